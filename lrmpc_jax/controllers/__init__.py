@@ -1,0 +1,1 @@
+"""The MPC controllers: NMPC (nominal), RNMPC (min-max over scenarios), LRMPC (linearized robust)."""

@@ -1,0 +1,155 @@
+"""Nominal NMPC (paper (79)): Gauss-Newton SQP with an exact box-QP subproblem.
+
+    min_{u_min <= u <= u_max}  ||u - u_ref||_V^2 + ||Y(x_k, u, theta_nom) - y_ref||_W^2
+
+Each iteration linearises Y at the current u with ``jax.jacfwd``, solves the
+Gauss-Newton box QP in the step d (:func:`lrmpc_jax.qp.solve_box_qp_core`) and
+backtracks on the true cost (Armijo). A fixed point of the iteration is a KKT
+point of the nonlinear problem; it stops when the step or the projected
+gradient is below tolerance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .. import _results as RES
+from ..integrate import predict
+from ..problem import Problem
+from ..qp import solve_box_qp_core
+from ..sensitivity import chain_sensitivities, sample_jacobians
+from .base import ControllerMixin, fallback, warm_u
+
+
+class NMPCSolution(NamedTuple):
+    """Attributes: u [Np]; converged; value (cost at u); iterations (Gauss-Newton);
+    qp_iterations (total active-set iterations); kkt_error (projected gradient);
+    status (int32, :mod:`lrmpc_jax._results`); fallback (safe input applied)."""
+
+    u: jax.Array
+    converged: jax.Array
+    value: jax.Array
+    iterations: jax.Array
+    qp_iterations: jax.Array
+    kkt_error: jax.Array
+    status: jax.Array
+    fallback: jax.Array
+
+
+def tracking_cost(prob, x, u, u_ref, y_ref, w, theta=None):
+    """Pi(x, u, theta) = ||u - u_ref||_V^2 + ||Y - y_ref||_W^2 (paper (10))."""
+    e = u - u_ref
+    r = predict(prob, x, u, theta, w) - y_ref
+    return e @ prob.V @ e + r @ prob.W @ r
+
+
+def gauss_newton_sqp(prob, cost_and_model, x, u0, *, maxiter, tol):
+    """Generic Gauss-Newton SQP on a box, shared by NMPC (and usable by others).
+
+    ``cost_and_model(u) -> (cost, g, H)``: true cost, its gradient and a PSD
+    Gauss-Newton Hessian at u.
+    """
+    lo, hi = prob.u_min, prob.u_max
+    Np = prob.Np
+
+    class S(NamedTuple):
+        u: jax.Array
+        cost: jax.Array
+        it: jax.Array
+        qp_it: jax.Array
+        done: jax.Array
+        kkt: jax.Array
+        ls_failed: jax.Array
+
+    def cost_only(u):
+        return cost_and_model(u, False)[0]
+
+    def body(s):
+        c, g, H = cost_and_model(s.u, True)
+        kkt = jnp.max(jnp.abs(s.u - jnp.clip(s.u - g, lo, hi)))
+        qp = solve_box_qp_core(H, g, lo - s.u, hi - s.u, z0=jnp.zeros(Np))
+        d = qp.z
+        slope = g @ d
+
+        def ls_cond(a):
+            alpha, c_new = a
+            return (c_new > c + 1e-4 * alpha * slope + 1e-15 * jnp.abs(c)) & (alpha > 1e-6)
+
+        def ls_body(a):
+            alpha, _ = a
+            alpha = 0.5 * alpha
+            return alpha, cost_only(s.u + alpha * d)
+
+        alpha, c_new = lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0), cost_only(s.u + d)))
+        accept = c_new <= c + 1e-15 * jnp.abs(c) + 1e-300
+        step = jnp.where(accept, alpha, 0.0) * d
+        u_new = jnp.clip(s.u + step, lo, hi)
+        small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(s.u)))
+        # a predicted decrease below the cost's rounding level cannot be resolved:
+        # the iterate is optimal to machine precision
+        tiny = -slope <= 1e-14 * (1.0 + jnp.abs(c))
+        done = small | tiny | (kkt <= tol * (1.0 + jnp.abs(g).max())) | ~accept
+        return S(u_new, jnp.where(accept, c_new, c), s.it + 1, s.qp_it + qp.iterations, done, kkt,
+                 (~accept) & ~small & ~tiny)
+
+    s0 = S(u0, cost_only(u0), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False),
+           jnp.asarray(jnp.inf), jnp.asarray(False))
+    s = lax.while_loop(lambda s: (~s.done) & (s.it < maxiter), body, s0)
+    return s
+
+
+@dataclasses.dataclass(frozen=True)
+class NMPC(ControllerMixin):
+    """Nominal NMPC at theta_nom (paper (79)).
+
+    Args:
+        prob: the :class:`~lrmpc_jax.problem.Problem`.
+        maxiter: Gauss-Newton iteration limit.
+        tol: relative tolerance on the step and on the projected gradient.
+
+    Examples:
+        >>> import lrmpc_jax as lj, jax.numpy as jnp
+        >>> prob = lj.paper_problem()
+        >>> sol = lj.NMPC(prob).solve(prob.x0, jnp.full(5, 0.71), jnp.full(5, 25.0))
+        >>> bool(sol.converged), sol.u.shape
+        (True, (5,))
+    """
+
+    prob: Problem
+    maxiter: int = 30
+    tol: float = 1e-10
+
+    def solve_core(self, x, u_ref, y_ref, w=None, warm=None, theta=None):
+        prob = self.prob
+        V, W = prob.V, prob.W
+        theta = prob.theta_nom if theta is None else theta
+
+        def cost_and_model(u, need_model):
+            if not need_model:
+                return (tracking_cost(prob, x, u, u_ref, y_ref, w, theta),)
+
+            Y, xs, A, B, T = sample_jacobians(prob, x, u, w, theta, wrt_theta=False)
+            J, _ = chain_sensitivities(prob, xs, A, B, T)
+            e, r = u - u_ref, Y - y_ref
+            c = e @ V @ e + r @ W @ r
+            g = 2.0 * (V @ e + J.T @ (W @ r))
+            H = 2.0 * (V + J.T @ W @ J)
+            H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / prob.Np * jnp.eye(prob.Np)
+            return c, g, H
+
+        u0 = warm_u(warm, u_ref, prob.u_min, prob.u_max)
+        s = gauss_newton_sqp(prob, cost_and_model, x, u0, maxiter=self.maxiter, tol=self.tol)
+        ok = jnp.all(jnp.isfinite(s.u)) & jnp.isfinite(s.cost)
+        u = fallback(ok, s.u, u_ref, prob.u_min, prob.u_max)
+        status = jnp.where(~ok, RES.NONFINITE,
+                           jnp.where(s.ls_failed, RES.LINESEARCH_FAILED,
+                                     jnp.where(s.done, RES.SUCCESSFUL, RES.MAX_STEPS_REACHED))).astype(jnp.int32)
+        return NMPCSolution(u, ok & s.done & ~s.ls_failed, s.cost, s.it, s.qp_it, s.kkt, status, ~ok)
+
+
+jax.tree_util.register_dataclass(NMPC, data_fields=["prob"], meta_fields=["maxiter", "tol"])

@@ -1,0 +1,85 @@
+"""Classical RK4 with the input held over each sample.
+
+``step_sample`` is the one-sample map g(x_k, u_k, theta) of the paper (5)-(7):
+``n_sub = Ts/Td`` RK4 steps of size Td with u held constant. ``predict``
+rolls g over the horizon with ``lax.scan`` and returns the predicted outputs
+Y = [y_{k+1}, ..., y_{k+Np}].
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+#: how many RK4 steps the inner loop unrolls (speed/compile-time trade-off).
+UNROLL = 1  # measured fastest on XLA:CPU (unrolling 5-50 was 5-60x slower)
+
+
+def rk4_step(rhs: Callable, x, u, w, theta, dt):
+    """One classical Runge-Kutta 4 step of ``dx/dt = rhs(x, u, w, theta)``."""
+    k1 = rhs(x, u, w, theta)
+    k2 = rhs(x + 0.5 * dt * k1, u, w, theta)
+    k3 = rhs(x + 0.5 * dt * k2, u, w, theta)
+    k4 = rhs(x + dt * k3, u, w, theta)
+    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def step_sample(rhs: Callable, x, u, w, theta, Td: float, n_sub: int, *, t0=0.0, light: Optional[Callable] = None):
+    """g(x, u, theta): ``n_sub`` RK4 steps of size ``Td`` with ``u`` held.
+
+    Args:
+        rhs: model right-hand side ``rhs(x, u, w, theta)``.
+        x: [nx] state at the start of the sample.
+        u: scalar input held over the sample.
+        w: [nw] exogenous inputs (constant over the sample unless ``light`` is given).
+        theta: [ntheta] parameters.
+        Td: RK4 step; n_sub: number of steps.
+        t0: start time (days), only used with ``light``.
+        light: optional ``light(t) -> I``; if given, ``w[-1]`` is replaced by the
+            light at each RK4 stage time (the plant's time-varying light).
+    """
+    if light is None:
+        f = rhs
+    else:
+        def f_t(x_, t):
+            return rhs(x_, u, w.at[-1].set(light(t)), theta)
+
+    def body(i, x_):
+        if light is None:
+            return rk4_step(f, x_, u, w, theta, Td)
+        t = t0 + i * Td
+        k1 = f_t(x_, t)
+        k2 = f_t(x_ + 0.5 * Td * k1, t + 0.5 * Td)
+        k3 = f_t(x_ + 0.5 * Td * k2, t + 0.5 * Td)
+        k4 = f_t(x_ + Td * k3, t + Td)
+        return x_ + (Td / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    return lax.fori_loop(0, n_sub, body, x, unroll=min(UNROLL, n_sub))
+
+
+def rollout(model, x, u_seq, w, theta, Td: float, n_sub: int):
+    """States and outputs over a horizon.
+
+    Args:
+        x: [nx] initial state; u_seq: [Np] inputs.
+
+    Returns:
+        (xs [Np, nx], ys [Np]): the states x_{k+1..k+Np} and outputs y_{k+1..k+Np}.
+    """
+
+    def body(x_, u):
+        xn = step_sample(model.rhs, x_, u, w, theta, Td, n_sub)
+        return xn, (xn, model.output(xn))
+
+    _, (xs, ys) = lax.scan(body, x, u_seq)
+    return xs, ys
+
+
+def predict(prob, x, u_seq, theta=None, w=None):
+    """Predicted outputs Y = [y_{k+1}, ..., y_{k+Np}] (paper (5)-(7)), shape [Np]."""
+    theta = prob.theta_nom if theta is None else theta
+    w = prob.w if w is None else w
+    return rollout(prob.model, x, u_seq, w, theta, prob.Td, prob.n_sub)[1]

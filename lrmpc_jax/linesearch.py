@@ -1,0 +1,91 @@
+"""Golden-section search of a unimodal scalar function on a bracket (jitted, vmappable).
+
+The state is a pytree (bracket ends, two interior points and their values), the
+number of iterations is fixed, so a batch of searches under ``jax.vmap`` runs in
+lockstep with no data-dependent control flow (optimistix ``GoldenSearch`` keeps
+the same lower/middle/upper state; here the loop is a ``fori_loop``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
+
+
+class GoldenResult(NamedTuple):
+    """Attributes: x (best point), f (its value), lower/upper (final bracket),
+    at_lower/at_upper (the minimiser sits at a bracket end: the true minimum may
+    lie outside), evaluations."""
+
+    x: jax.Array
+    f: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    at_lower: jax.Array
+    at_upper: jax.Array
+    evaluations: jax.Array
+
+
+class GoldenState(NamedTuple):
+    a: jax.Array
+    b: jax.Array
+    c: jax.Array
+    d: jax.Array
+    fc: jax.Array
+    fd: jax.Array
+
+
+def golden_section(f: Callable, lower, upper, *, iterations: int = 40, f_lower=None, f_upper=None) -> GoldenResult:
+    """Minimise a unimodal ``f`` on ``[lower, upper]`` by golden-section search.
+
+    Each iteration shrinks the bracket by 0.618 at one evaluation of ``f``; the
+    result is the best of the final interior point and the two ends (the ends are
+    evaluated unless given as ``f_lower``/``f_upper``), so minima on the bracket
+    edge are found and flagged.
+
+    Args:
+        f: scalar function of a scalar (traceable).
+        lower, upper: bracket (``lower < upper``).
+        iterations: number of shrink steps (static).
+
+    Returns:
+        :class:`GoldenResult`.
+    """
+    lower = jnp.asarray(lower, jnp.float64)
+    upper = jnp.asarray(upper, jnp.float64)
+    c = upper - INV_PHI * (upper - lower)
+    d = lower + INV_PHI * (upper - lower)
+    st = GoldenState(lower, upper, c, d, f(c), f(d))
+
+    def body(_, s):
+        left = s.fc <= s.fd  # minimum in [a, d]
+        a = jnp.where(left, s.a, s.c)
+        b = jnp.where(left, s.d, s.b)
+        c_new = jnp.where(left, b - INV_PHI * (b - a), s.d)
+        d_new = jnp.where(left, s.c, a + INV_PHI * (b - a))
+        x_eval = jnp.where(left, c_new, d_new)
+        fx = f(x_eval)
+        fc = jnp.where(left, fx, s.fd)
+        fd = jnp.where(left, s.fc, fx)
+        return GoldenState(a, b, c_new, d_new, fc, fd)
+
+    st = lax.fori_loop(0, iterations, body, st)
+    fl = f(lower) if f_lower is None else f_lower
+    fu = f(upper) if f_upper is None else f_upper
+    xm = jnp.where(st.fc <= st.fd, st.c, st.d)
+    fm = jnp.minimum(st.fc, st.fd)
+    cand_x = jnp.stack([lower, xm, upper])
+    cand_f = jnp.stack([fl, fm, fu])
+    cand_f = jnp.where(jnp.isnan(cand_f), jnp.inf, cand_f)
+    i = jnp.argmin(cand_f)
+    at_lower = (i == 0) | (st.a <= lower)
+    at_upper = (i == 2) | (st.b >= upper)
+    n_eval = iterations + 2 + (f_lower is None) + (f_upper is None)
+    return GoldenResult(cand_x[i], cand_f[i], st.a, st.b, at_lower & (i != 2), at_upper & (i != 0),
+                        jnp.asarray(n_eval, jnp.int32))

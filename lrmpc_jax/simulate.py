@@ -1,0 +1,164 @@
+"""Closed-loop simulation: one ``lax.scan`` over samples, vmappable over runs.
+
+At sample k the controller sees the measured state [y_k, Q_k, S_k] (noisy
+output, the other states exact — SPEC section 1), the reference windows
+``u_ref[k:k+Np]`` and ``y_ref[k:k+Np]`` (``y_ref[j]`` is the target of the output
+at t_{j+1}, so the window pairs with the predicted Y = [y_{k+1..k+Np}]), and
+its previous solution as a warm start. It predicts with theta_nom and the model's
+constant w; the plant integrates the same RK4 with ``theta_plant`` and the
+time-varying light ``light(t)``.
+
+Fallback policy: the controller itself returns the safe input clip(u_ref) when
+its solve is non-finite (see :mod:`lrmpc_jax.controllers.base`); with
+``fallback="unconverged"`` the simulator also applies u_ref[k] whenever the
+solve did not converge. ``traj.info`` carries every per-sample solution so
+failures are counted, never hidden.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _checks
+from .integrate import step_sample
+
+
+class Trajectory(NamedTuple):
+    """Closed-loop trajectory (add a leading run axis under vmap/Monte-Carlo).
+
+    Attributes:
+        t: [steps+1] sample times (days).
+        x: [steps+1, nx] plant states.
+        u: [steps] applied inputs.
+        y: [steps] measured outputs (noisy).
+        y_ref: [steps] output reference for x[1:], i.e. ``y_ref[k]`` targets ``x[k+1]``.
+        u_ref: [steps] input reference at each sample.
+        error: [steps] tracking error output(x[k+1]) - y_ref[k].
+        info: the controller's solution pytree stacked over samples.
+    """
+
+    t: Any
+    x: Any
+    u: Any
+    y: Any
+    y_ref: Any
+    u_ref: Any
+    error: Any
+    info: Any
+
+
+def day_night_light(t, amplitude=280.0, base=None):
+    """The paper's day/night plant light I(t) = 280 max(0, sin(2 pi t))^2 + I_opt (t in days)."""
+    from .problem import I_OPT_PAPER
+
+    base = I_OPT_PAPER if base is None else base
+    return amplitude * jnp.maximum(0.0, jnp.sin(2.0 * jnp.pi * t)) ** 2 + base
+
+
+def _as_sequence(name, v, n):
+    """Scalar -> constant sequence of length n; sequence -> checked."""
+    if _checks.is_concrete(v):
+        a = np.asarray(v, dtype=np.float64)
+        if a.ndim == 0:
+            a = np.full(n, float(a))
+        _checks.check_array(name, a, (n,))
+        return jnp.asarray(a)
+    v = jnp.asarray(v, jnp.float64)
+    return jnp.broadcast_to(v, (n,)) if v.ndim == 0 else v
+
+
+def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Optional[Callable] = None,
+             key=None, noise_std=0.1, fallback: str = "nonfinite") -> Trajectory:
+    """Simulate one closed loop of ``steps`` samples (jit- and vmap-able).
+
+    Args:
+        ctrl: an MPC controller (NMPC, RNMPC, LRMPC, ...).
+        x0: [nx] initial plant state.
+        u_ref, y_ref: [steps + Np] reference sequences (sample k sees [k, k+Np)),
+            or scalars for constant references.
+        steps: number of samples (static).
+        theta_plant: [ntheta] plant parameters (default theta_nom).
+        light: ``None`` (the plant uses the model's w) or a function ``t -> I``.
+        key: PRNG key for the measurement noise (default ``PRNGKey(0)``).
+        noise_std: standard deviation of the noise on the measured output (0: off).
+        fallback: ``"nonfinite"`` (default; the controller's own safe input) or
+            ``"unconverged"`` (also apply u_ref[k] when a solve did not converge).
+
+    Returns:
+        :class:`Trajectory`.
+
+    Examples:
+        >>> import lrmpc_jax as lj
+        >>> prob = lj.paper_problem()
+        >>> traj = lj.simulate(lj.NMPC(prob), prob.x0, 0.71, 25.0, steps=3, noise_std=0.0)
+        >>> traj.x.shape, traj.u.shape
+        ((4, 3), (3,))
+    """
+    prob = ctrl.prob
+    if not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(f"`steps` must be an integer >= 1, got {steps!r}")
+    if fallback not in ("nonfinite", "unconverged"):
+        raise ValueError(f"`fallback` must be 'nonfinite' or 'unconverged', got {fallback!r}")
+    if light is not None and not callable(light):
+        raise ValueError("`light` must be None or a function t -> I")
+    n = steps + prob.Np
+    u_ref = _as_sequence("u_ref", u_ref, n)
+    y_ref = _as_sequence("y_ref", y_ref, n)
+    if _checks.is_concrete(x0):
+        _checks.check_array("x0", x0, (prob.model.nx,))
+        prob.model.check_state("x0", x0)
+    theta_plant = prob.theta_nom if theta_plant is None else theta_plant
+    if _checks.is_concrete(theta_plant):
+        _checks.check_array("theta_plant", theta_plant, (prob.model.ntheta,))
+    if _checks.is_concrete(noise_std):
+        if not np.isfinite(noise_std) or noise_std < 0:
+            raise ValueError(f"`noise_std` must be a finite number >= 0, got {noise_std!r}")
+    key = jax.random.PRNGKey(0) if key is None else key
+    return _simulate_jit(ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref, jnp.asarray(theta_plant, jnp.float64),
+                         key, jnp.asarray(noise_std, jnp.float64), steps=int(steps), light=light,
+                         fallback=fallback)
+
+
+@partial(jax.jit, static_argnames=("steps", "light", "fallback"))
+def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps, light, fallback):
+    return simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, steps=steps, light=light,
+                         fallback=fallback)
+
+
+def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps, light=None, fallback="nonfinite"):
+    """The traced closed loop (no checks): ``lax.scan`` over samples."""
+    prob = ctrl.prob
+    model = prob.model
+    Np, Ts = prob.Np, prob.Ts
+    idx = jnp.arange(steps)[:, None] + jnp.arange(Np)[None, :]
+    U_ref, Y_ref = u_ref[idx], y_ref[idx]
+    noise = noise_std * jax.random.normal(key, (steps,), dtype=jnp.float64)
+    ts = Ts * jnp.arange(steps + 1, dtype=jnp.float64)
+    mi = model.measured_output_index
+
+    def body(carry, inp):
+        x, warm = carry
+        k, e, ur, yr = inp
+        y = model.output(x) + e
+        x_meas = x.at[mi].set(y)
+        sol = ctrl.solve_core(x_meas, ur, yr, None, warm)
+        u = sol.u[0]
+        if fallback == "unconverged":
+            u = jnp.where(sol.converged, u, jnp.clip(ur[0], prob.u_min, prob.u_max))
+        x_next = step_sample(model.rhs, x, u, prob.w, theta_plant, prob.Td, prob.n_sub, t0=ts[k], light=light)
+        return (x_next, sol), (x_next, u, y, sol)
+
+    # the warm start of sample 0 is a "previous solution" whose shift is u_ref[0:Np]
+    warm0 = ctrl.solve_core(x0, U_ref[0], Y_ref[0], None, None)
+    warm0 = warm0._replace(u=jnp.concatenate([u_ref[:1], U_ref[0][:-1]]))
+    (_, _), (xs, us, ys, info) = lax.scan(body, (x0, warm0), (jnp.arange(steps), noise, U_ref, Y_ref))
+    x_all = jnp.concatenate([x0[None], xs])
+    err = jax.vmap(model.output)(xs) - y_ref[:steps]
+    return Trajectory(ts, x_all, us, ys, y_ref[:steps], u_ref[:steps], err, info)
