@@ -32,3 +32,5 @@ from .references import (  # noqa: E402
     case2_references as case2_references,
     equilibrium as equilibrium,
 )
+from .rrls import RRLSSolution as RRLSSolution, rrls as rrls, rrls_lower_level as rrls_lower_level  # noqa: E402
+from .controllers.lrmpc import LRMPC as LRMPC, LRMPCSolution as LRMPCSolution  # noqa: E402

@@ -89,3 +89,36 @@ def golden_section(f: Callable, lower, upper, *, iterations: int = 40, f_lower=N
     n_eval = iterations + 2 + (f_lower is None) + (f_upper is None)
     return GoldenResult(cand_x[i], cand_f[i], st.a, st.b, at_lower & (i != 2), at_upper & (i != 0),
                         jnp.asarray(n_eval, jnp.int32))
+
+
+def grid_search(f: Callable, lower, upper, *, iterations: int = 12, points: int = 8) -> GoldenResult:
+    """Parallel bracketing search: ``points`` candidates per iteration, evaluated with ``vmap``.
+
+    Each iteration evaluates f on ``points`` equispaced interior points of the
+    bracket (one vectorised call) and shrinks the bracket to the neighbours of
+    the best one (factor 2/(points+1)). For a unimodal f this keeps the minimiser
+    inside the bracket. Same result type as :func:`golden_section`.
+    """
+    lower = jnp.asarray(lower, jnp.float64)
+    upper = jnp.asarray(upper, jnp.float64)
+    fv = jax.vmap(f)
+    frac = jnp.arange(1, points + 1, dtype=jnp.float64) / (points + 1)
+
+    def body(_, s):
+        a, b, xb, fb = s
+        xs = a + (b - a) * frac
+        fs = fv(xs)
+        fs = jnp.where(jnp.isnan(fs), jnp.inf, fs)
+        i = jnp.argmin(fs)
+        h = (b - a) / (points + 1)
+        better = fs[i] < fb
+        return (xs[i] - h, xs[i] + h, jnp.where(better, xs[i], xb), jnp.where(better, fs[i], fb))
+
+    fl, fu = f(lower), f(upper)
+    x0 = jnp.where(fl <= fu, lower, upper)
+    f0 = jnp.minimum(fl, fu)
+    a, b, xb, fb = lax.fori_loop(0, iterations, body, (lower, upper, x0, f0))
+    at_lower = xb == lower
+    at_upper = xb == upper
+    return GoldenResult(xb, fb, jnp.maximum(a, lower), jnp.minimum(b, upper), at_lower, at_upper,
+                        jnp.asarray(iterations * points + 2, jnp.int32))

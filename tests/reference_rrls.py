@@ -71,7 +71,8 @@ def solve_qp(H, f, lo, hi, Aeq=None, beq=None, rho=0.0, z0=None, maxiter=1000):
       H: [n, n] symmetric positive definite.  f: [n].  lo, hi: [n], lo <= hi.
       Aeq: [k, n], beq: [k] (optional; full row rank when rho == 0).
       rho: >= 0.
-      z0: [n] starting point, feasible for the box (and for Aeq when rho == 0).
+      z0: [n] starting point inside the box (the equality need not hold
+        there: each face solve imposes it). Default: the box centre.
 
     Returns:
       (z, nu, mu): minimiser, multipliers nu = (Aeq z - beq) / rho (or of the
@@ -295,7 +296,8 @@ class RobustLS:
         Ue, se, Vte = np.linalg.svd(Pt, full_matrices=False)
         keep = se > 1e-12 * max(se.max(initial=0.0), 1e-300)
         rt = Ue.T @ qt
-        if np.any(np.abs(rt[~keep]) > 1e-12 * (1.0 + np.abs(qt).max())):
+        resid = qt - Ue[:, keep] @ rt[keep]  # part of q_top outside range(P_top)
+        if np.abs(resid).max(initial=0.0) > 1e-12 * (1.0 + np.abs(qt).max()):
             return None
         Aeq = Vte[keep]
         beq = rt[keep] / se[keep]
@@ -344,10 +346,16 @@ class RobustLS:
             if slope >= 0.0:
                 break
             alpha = 1.0
+            pg = np.abs(self.projected_gradient(z, g)).max()
             while alpha > 1e-12:
                 zn = np.clip(z + alpha * p, self.lo, self.hi)
                 Fn, gn = self.F(zn)
-                if Fn <= Fz + 1e-4 * alpha * slope or Fn <= Fz:
+                if Fn <= Fz + 1e-4 * alpha * slope:  # Armijo
+                    break
+                # Near the optimum F changes below its rounding: accept a step
+                # that reduces the stationarity residual instead.
+                if (abs(Fn - Fz) <= 1e-13 * (1.0 + abs(Fz)) and
+                        np.abs(self.projected_gradient(zn, gn)).max() < 0.5 * pg):
                     break
                 alpha *= 0.5
             else:
@@ -567,7 +575,7 @@ def _unconstrained_opt(d):
     return z
 
 
-def _mpc_like(rng, n, m, b_shift=0.0):
+def _mpc_like(rng, n, m, b_shift=0.0, raw_gamma=False):
     """Data shaped like the paper's linearised MPC (SPEC section 3): A = G_u
     lower triangular with positive diagonal, C = G_theta nearly rank one
     (sensitivities growing along the horizon) with one dominant column,
@@ -583,7 +591,8 @@ def _mpc_like(rng, n, m, b_shift=0.0):
     C = (t[:, None] * colscale[None, :]) * (1.0 + 0.05 * rng.standard_normal((n, m)))
     dth = rng.uniform(0.01, 3.0, m)
     dth[rng.integers(m)] = rng.uniform(100.0, 600.0)  # the K_iI-like entry
-    gamma = float(np.linalg.norm(dth)) * rng.uniform(0.005, 0.05)
+    # The raw ball of the paper (gamma = ||delta theta_max|| ~ 600) or a scaled one.
+    gamma = float(np.linalg.norm(dth)) * (1.0 if raw_gamma else rng.uniform(0.005, 0.05))
     V = np.eye(n) if rng.uniform() < 0.5 else _spd(rng, n, 0.5, 1.5)
     W = np.eye(n) if rng.uniform() < 0.5 else _spd(rng, n, 0.5, 1.5)
     b = rng.uniform(-1.0, 1.0, n) * t / n + b_shift
@@ -607,6 +616,8 @@ def random_instance(rng, n, p, m, kind, max_tries=50, return_ref=False):
       "repeated"       top eigenvalue of C^T W C repeated (needs p >= m >= 2).
       "hard"           MPC-like (p = n): lam* = lambda_min at the optimum
                        (verified with rrls_bruteforce, gap <= 1e-9 relative).
+      "hard_large"     as "hard" with the paper's raw ball, gamma ~ 100-600:
+                       values ~ 1e5-1e8, the scale of the real LRMPC problem.
       "hard_infeasible" MPC-like with b shifted so that the hard-case equality
                        U_top^T C^T W (A z - b) = 0 has no solution in the box:
                        lam* > lambda_min strictly (verified).
@@ -669,10 +680,10 @@ def _draw(rng, n, p, m, kind, max_tries):
             width = rng.uniform(0.3, 1.5, n)
             d["lo"], d["hi"] = -width, width * rng.uniform(0.5, 1.5, n)
             return d, None
-        elif kind == "hard":
+        elif kind in ("hard", "hard_large"):
             if p != n:
                 raise ValueError("hard instances are MPC-like: p == n")
-            d = _mpc_like(rng, n, m)
+            d = _mpc_like(rng, n, m, raw_gamma=kind == "hard_large")
             ref = classify(d)
             if ref[2]["hard"] and ref[2]["kkt"] < 0:
                 return d, ref
@@ -816,13 +827,14 @@ def _self_check():
     print("4. rrls_bruteforce against own bilevel rrls_dual and plain L-BFGS-B")
     import time
     shapes = [(2, 2, 1), (3, 4, 2), (3, 2, 4), (5, 5, 6), (8, 6, 3)]
-    kinds = ["interior", "active", "rank_deficient", "repeated", "hard", "hard_infeasible"]
+    kinds = ["interior", "active", "rank_deficient", "repeated", "hard", "hard_large",
+             "hard_infeasible"]
     stats = {}
     st_dual = st_zdual = 0.0
     for kind in kinds:
         for shape in shapes:
             n, p, m = shape
-            if kind == "hard" and p != n:
+            if kind.startswith("hard") and kind != "hard_infeasible" and p != n:
                 continue
             if kind == "repeated" and not p >= m >= 2:
                 continue
@@ -850,6 +862,9 @@ def _self_check():
                 st["lb"] = max(st["lb"], lb_z_err)
                 if info["chosen"] != "kink":
                     st["kkt"] = max(st["kkt"], info["kkt"] / (1 + abs(val)))
+                    assert info["kkt"] <= 1e-10 * (1 + abs(val)), (kind, shape, seed, info)
+                else:  # ||nu|| <= 2 tau: the kink point is optimal
+                    assert info["kkt"] <= 1e-8, (kind, shape, seed, info)
     for kind, st in stats.items():
         print(f"   {kind:16s} n={st['count']:2d} hard={st['hard']:2d} "
               f"max time {st['t']:.2f}s, max |z_lbfgs - z| {st['lb']:.1e}, "

@@ -39,6 +39,7 @@ CASES = (
     + [("rank_deficient", s, k) for s in SHAPES if min(s[1], s[2]) >= 2 for k in range(2)]
     + [("hard", (5, 5, 6), k) for k in range(4)]
     + [("hard", (2, 2, 1), 0), ("hard", (8, 8, 6), 0), ("hard", (8, 8, 6), 1)]
+    + [("hard_large", (5, 5, 6), k) for k in range(2)]
     + [("hard_infeasible", s, 0) for s in SHAPES]
     + [("repeated", (3, 4, 2), k) for k in range(2)]
     + [("repeated", s, k) for s in [(8, 6, 3), (8, 8, 6)] for k in range(3)]
@@ -130,7 +131,7 @@ def test_instance_classes_present():
     assert len(hard) >= 10, len(hard)
     assert len(interior) >= 10, len(interior)
     for case, info in infos.items():
-        if case[0] == "hard":
+        if case[0] in ("hard", "hard_large"):
             assert info["lam_rel_gap"] <= HARD_RTOL, case
         if case[0] == "hard_infeasible":
             assert not info["kink_feasible"] and info["lam_rel_gap"] > 1e-6, case

@@ -1,0 +1,288 @@
+"""Robust regularised least squares with box constraints (Sayed et al. 2002; paper (52)-(66)).
+
+Solves exactly::
+
+    min_{lo <= z <= hi}  max_{||xi||_2 <= gamma}  ||z||_V^2 + ||A z - b + C xi||_W^2
+
+by the paper's bilevel method. With M = C^T W C = sum_i sigma_i v_i v_i^T,
+lambda_min = sigma_1 = ||M||_2 and q_i = W C v_i::
+
+    W(lambda) = W + W C (lambda I - M)^+ C^T W = W + sum_i q_i q_i^T / (lambda - sigma_i)
+    J(lambda) = min_{lo <= z <= hi} ||z||_V^2 + ||A z - b||_{W(lambda)}^2 + lambda gamma^2   (box QP)
+    lambda*   = argmin_{lambda > lambda_min} J(lambda),   value = J(lambda*)
+
+J is convex in lambda (it is the partial minimum of a jointly convex
+matrix-fractional function), hence unimodal in t = log(lambda - lambda_min),
+where the golden-section search runs. The eigendecomposition of M is done once
+per call; each trial lambda then costs one small box QP.
+
+The hard case (SPEC note iv). On the paper's problem lambda* is usually
+lambda_min itself: the term (q_1^T (A z - b))^2 / (lambda - sigma_1) forces
+q_1^T (A z - b) = 0 as lambda -> lambda_min^+. Forming E(lambda) = V + A^T W(lambda) A
+there is hopeless (condition ~ 1/(lambda - lambda_min)); instead each term is a
+penalty row of :func:`lrmpc_jax.qp.solve_box_qp_core`, whose augmented KKT system
+stays well conditioned and tends to the equality-constrained QP in the limit.
+The bracket's lower end is lambda_min (1 + 1e-13): J there equals the limit
+J(lambda_min^+) to ~1e-13 relative, and ``hard_case`` reports that the minimum
+sits there. The upper end lambda_hi = J(lambda_0) / gamma^2 is rigorous, since
+J(lambda) >= lambda gamma^2. Repeated top eigenvalues need nothing special (each
+direction has its own row). When gamma = 0 or C = 0 the problem is the nominal
+one and lambda = lambda_min is returned.
+
+A literal pseudo-inverse *at* lambda_min drops the top directions and gives the
+nominal (non-robust) controller; :func:`rrls_lower_level` with
+``literal_pinv=True`` reproduces it for comparison.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import _checks
+from . import _results as RES
+from jax import lax
+
+from .linesearch import GoldenResult, golden_section, grid_search
+from .qp import solve_box_qp_core
+
+#: relative offset of the bracket's lower end above lambda_min
+HARD_CASE_EPS = 1e-13
+
+
+class RRLSSolution(NamedTuple):
+    """Full result of :func:`rrls_core`.
+
+    Attributes:
+        z: [n] robust minimiser.
+        lam: optimal multiplier lambda* (>= lam_min).
+        value: robust (min-max) value J(lambda*).
+        lam_min: ||C^T W C||_2.
+        hard_case: bool, lambda* at lambda_min^+ (the equality-constrained limit).
+        at_upper: bool, lambda* at the upper bracket end (should not happen).
+        converged: bool, every QP converged and lambda* not at the upper end.
+        evaluations: number of J(lambda) evaluations.
+        qp_iterations: active-set iterations of the final QP.
+        kkt_error: KKT residual of the final QP.
+        status: int32 status code.
+    """
+
+    z: jax.Array
+    lam: jax.Array
+    value: jax.Array
+    lam_min: jax.Array
+    hard_case: jax.Array
+    at_upper: jax.Array
+    converged: jax.Array
+    evaluations: jax.Array
+    qp_iterations: jax.Array
+    kkt_error: jax.Array
+    status: jax.Array
+
+
+class _Prepared(NamedTuple):
+    P: jax.Array
+    q: jax.Array
+    R: jax.Array
+    s: jax.Array
+    sigma: jax.Array
+    keep: jax.Array
+    sigma1: jax.Array
+    scale: jax.Array
+    const: jax.Array
+    gamma2: jax.Array
+
+
+def _prepare(A, b, C, V, W, gamma):
+    M = C.T @ W @ C
+    M = 0.5 * (M + M.T)
+    sigma, U = jnp.linalg.eigh(M)
+    sigma = jnp.maximum(sigma, 0.0)
+    sigma1 = sigma[-1]
+    Qd = W @ C @ U  # q_i as columns
+    # directions with a negligible eigenvalue carry q_i ~ 0: drop them
+    keep = sigma > 1e-13 * jnp.maximum(sigma1, jnp.finfo(A.dtype).tiny)
+    degenerate = (gamma * gamma * sigma1) <= 0.0
+    keep = keep & ~degenerate
+    R = jnp.where(keep[:, None], Qd.T @ A, 0.0)
+    s = jnp.where(keep, Qd.T @ b, 0.0)
+    P = 2.0 * (V + A.T @ W @ A)
+    P = 0.5 * (P + P.T)
+    q = -2.0 * (A.T @ (W @ b))
+    scale = jnp.where(sigma1 > 0, sigma1, 1.0)
+    return _Prepared(P, q, R, s, sigma, keep, sigma1, scale, b @ W @ b, gamma * gamma)
+
+
+def _widths(prep, t):
+    """d_i = (lambda - sigma_i)/2 with lambda = sigma_1 + scale e^t, computed without cancellation."""
+    gap = prep.scale * jnp.exp(t)  # lambda - sigma_1
+    d = 0.5 * ((prep.sigma1 - prep.sigma) + gap)
+    return jnp.where(prep.keep, d, 1.0), prep.sigma1 + gap
+
+
+def _lower_level(prep, lo, hi, t, z0, maxiter):
+    d, lam = _widths(prep, t)
+    qp = solve_box_qp_core(prep.P, prep.q, lo, hi, prep.R, prep.s, d, z0, maxiter=maxiter)
+    z = qp.z
+    obj = 0.5 * z @ prep.P @ z + prep.q @ z + 0.5 * jnp.sum((prep.R @ z - prep.s) * qp.mu)
+    J = obj + prep.const + lam * prep.gamma2
+    return qp, J, lam
+
+
+def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: int = 40, search: str = "golden",
+              qp_maxiter=None) -> RRLSSolution:
+    """Jit/vmap-friendly robust regularised least squares (no input checks).
+
+    Args:
+        A: [p, n]; b: [p]; C: [p, m]; V: [n, n] PSD; W: [p, p] SPD; gamma >= 0;
+        lo, hi: [n] bounds; z0: optional [n] QP warm start.
+        iterations: golden-section iterations (static); search: "golden" or
+            "grid" (parallel: 8 candidates per iteration, vmapped).
+
+    Returns:
+        :class:`RRLSSolution`.
+    """
+    n = A.shape[1]
+    z0 = jnp.clip(jnp.zeros(n, A.dtype) if z0 is None else z0, lo, hi)
+    prep = _prepare(A, b, C, V, W, gamma)
+    t_lo = jnp.log(HARD_CASE_EPS)
+    # rigorous upper bracket: J(lambda) >= lambda gamma^2  =>  lambda* <= J(lambda_0)/gamma^2
+    _, J0, lam0 = _lower_level(prep, lo, hi, jnp.asarray(0.0), z0, qp_maxiter)
+    lam_hi = J0 / jnp.maximum(prep.gamma2, jnp.finfo(A.dtype).tiny)
+    t_hi = jnp.log(jnp.maximum((lam_hi - prep.sigma1) / prep.scale, 1.0)) + 1e-3
+    t_hi = jnp.where(jnp.isfinite(t_hi), jnp.minimum(t_hi, 700.0), 700.0)
+
+    def f(t):
+        return _lower_level(prep, lo, hi, t, z0, qp_maxiter)[1]
+
+    # Hard-case test at the lower end: by the envelope theorem
+    # dJ/dlambda = gamma^2 - sum_i (q_i^T r)^2/(lambda - sigma_i)^2 = gamma^2 - |mu|^2/4,
+    # and J is convex, so dJ/dlambda >= 0 at lambda_min^+ means lambda* = lambda_min^+.
+    qp_lo, J_lo, _ = _lower_level(prep, lo, hi, t_lo, z0, qp_maxiter)
+    slope_lo = prep.gamma2 - 0.25 * jnp.sum(jnp.where(prep.keep, qp_lo.mu, 0.0) ** 2)
+    degenerate = ~jnp.any(prep.keep)
+    skip = (slope_lo >= 0.0) | degenerate
+
+    def edge():
+        return GoldenResult(t_lo, J_lo, t_lo, t_lo, jnp.asarray(True), jnp.asarray(False), jnp.asarray(1, jnp.int32))
+
+    def search_fn():
+        if search == "golden":
+            return golden_section(f, t_lo, t_hi, iterations=iterations, f_lower=J_lo)
+        return grid_search(f, t_lo, t_hi, iterations=iterations)
+
+    if search not in ("golden", "grid"):
+        raise ValueError(f"`search` must be 'golden' or 'grid', got {search!r}")
+    res = lax.cond(skip, edge, search_fn)
+    qp, J, lam = _lower_level(prep, lo, hi, res.x, z0, qp_maxiter)
+    hard = res.at_lower | degenerate
+    lam = jnp.where(hard, prep.sigma1, lam)
+    at_upper = res.at_upper & ~degenerate
+    finite = jnp.all(jnp.isfinite(qp.z)) & jnp.isfinite(J)
+    status = jnp.where(~finite, RES.NONFINITE,
+                       jnp.where(~qp.converged, RES.QP_NOT_CONVERGED,
+                                 jnp.where(at_upper, RES.LINESEARCH_FAILED, RES.SUCCESSFUL))).astype(jnp.int32)
+    converged = finite & qp.converged & ~at_upper
+    return RRLSSolution(qp.z, lam, J, prep.sigma1, hard, at_upper, converged, res.evaluations + 3,
+                        qp.iterations, qp.kkt_error, status)
+
+
+def _check_rrls_inputs(A, b, C, V, W, gamma, lo, hi):
+    A = _checks.check_array("A", A, ndim=2)
+    p, n = A.shape
+    _checks.check_array("b", b, (p,))
+    C = _checks.check_array("C", C, ndim=2)
+    if C.shape[0] != p:
+        raise ValueError(f"`C` must have {p} rows (like A), got shape {C.shape}")
+    _checks.check_array("V", V, (n, n))
+    _checks.check_array("W", W, (p, p))
+    _checks.check_psd("V", V, strict=False)
+    _checks.check_psd("W", W, strict=True)
+    _checks.check_array("gamma", gamma, ())
+    if float(gamma) < 0:
+        raise ValueError(f"`gamma` must be >= 0, got {float(gamma)}")
+    lo = _checks.check_array("lo", lo, (n,), finite=False)
+    hi = _checks.check_array("hi", hi, (n,), finite=False)
+    import numpy as np
+
+    if np.isnan(lo).any() or np.isnan(hi).any():
+        raise ValueError("`lo` and `hi` must not contain NaN")
+    _checks.check_bounds("lo", lo, "hi", hi, strict=False)
+    Vn = np.asarray(V)
+    H = Vn + np.asarray(A).T @ np.asarray(W) @ np.asarray(A)
+    if np.linalg.eigvalsh(0.5 * (H + H.T)).min() <= 1e-14 * max(1.0, np.abs(H).max()):
+        raise ValueError("`V + A^T W A` must be positive definite (the problem must be strictly convex)")
+
+
+_rrls_jit = jax.jit(rrls_core, static_argnames=("iterations", "search", "qp_maxiter"))
+
+
+def rrls(A, b, C, V, W, gamma, lo, hi, *, iterations: int = 40, search: str = "golden", full_output: bool = False):
+    """Exact box-constrained robust regularised least squares (SPEC section 3).
+
+    ``min_{lo <= z <= hi} max_{||xi|| <= gamma} ||z||_V^2 + ||A z - b + C xi||_W^2``
+
+    Args:
+        A: [p, n]; b: [p]; C: [p, m]; V: [n, n] PSD; W: [p, p] SPD;
+        gamma: ball radius (>= 0); lo, hi: [n] bounds with lo <= hi.
+        iterations: golden-section iterations on log(lambda - lambda_min).
+        search: "golden" (default, the paper's) or "grid" (vmapped candidates).
+        full_output: return the :class:`RRLSSolution` (status, hard-case flag, ...).
+
+    Returns:
+        ``(z, lam, value)``, or the :class:`RRLSSolution` if ``full_output``.
+
+    Raises:
+        ValueError: wrong shapes, NaN/inf, gamma < 0, lo > hi, V not PSD, W not SPD.
+
+    Examples:
+        >>> import jax.numpy as jnp, lrmpc_jax as lj
+        >>> z, lam, value = lj.rrls(jnp.eye(2), jnp.ones(2), jnp.eye(2), jnp.eye(2), jnp.eye(2),
+        ...                         0.1, -jnp.ones(2), jnp.ones(2))
+        >>> z.shape
+        (2,)
+    """
+    if _checks.is_concrete(A, b, C, V, W, gamma, lo, hi):
+        _check_rrls_inputs(A, b, C, V, W, gamma, lo, hi)
+    f64 = lambda a: jnp.asarray(a, jnp.float64)  # noqa: E731
+    sol = _rrls_jit(f64(A), f64(b), f64(C), f64(V), f64(W), f64(gamma), f64(lo), f64(hi),
+                    iterations=iterations, search=search)
+    return sol if full_output else (sol.z, sol.lam, sol.value)
+
+
+@partial(jax.jit, static_argnames=("literal_pinv",))
+def _lower_level_at(A, b, C, V, W, gamma, lo, hi, lam, literal_pinv):
+    prep = _prepare(A, b, C, V, W, gamma)
+    gap = lam - prep.sigma1
+    t = jnp.log(jnp.maximum(gap, 0.0) / prep.scale)
+    if literal_pinv:
+        # (lambda I - M)^+ literally: directions with lambda - sigma_i ~ 0 are dropped
+        d_raw = lam - prep.sigma
+        drop = jnp.abs(d_raw) <= 1e-12 * prep.scale
+        prep = prep._replace(keep=prep.keep & ~drop)
+        t = jnp.where(gap <= 1e-12 * prep.scale, 0.0, t)  # widths of dropped rows are irrelevant
+        d = jnp.where(prep.keep, 0.5 * d_raw, 1.0)
+        qp = solve_box_qp_core(prep.P, prep.q, lo, hi, jnp.where(prep.keep[:, None], prep.R, 0.0),
+                               jnp.where(prep.keep, prep.s, 0.0), d, None)
+        z = qp.z
+        obj = 0.5 * z @ prep.P @ z + prep.q @ z + 0.5 * jnp.sum((prep.R @ z - prep.s) * qp.mu * prep.keep)
+        return z, obj + prep.const + lam * prep.gamma2
+    qp, J, _ = _lower_level(prep, lo, hi, t, None, None)
+    return qp.z, J
+
+
+def rrls_lower_level(A, b, C, V, W, gamma, lo, hi, lam, *, literal_pinv: bool = False):
+    """The lower level at a given lambda: ``(z(lambda), J(lambda))``.
+
+    With ``literal_pinv=True`` the pseudo-inverse (lambda I - C^T W C)^+ is taken
+    literally, so at lambda = lambda_min the top eigen-directions are dropped:
+    this is the (non-robust) answer the hard case warns about.
+    """
+    if _checks.is_concrete(A, b, C, V, W, gamma, lo, hi):
+        _check_rrls_inputs(A, b, C, V, W, gamma, lo, hi)
+    f64 = lambda a: jnp.asarray(a, jnp.float64)  # noqa: E731
+    return _lower_level_at(f64(A), f64(b), f64(C), f64(V), f64(W), f64(gamma), f64(lo), f64(hi), f64(lam),
+                           literal_pinv)
