@@ -34,3 +34,9 @@ from .references import (  # noqa: E402
 )
 from .rrls import RRLSSolution as RRLSSolution, rrls as rrls, rrls_lower_level as rrls_lower_level  # noqa: E402
 from .controllers.lrmpc import LRMPC as LRMPC, LRMPCSolution as LRMPCSolution  # noqa: E402
+from .montecarlo import (  # noqa: E402
+    MonteCarloResult as MonteCarloResult,
+    draw_parameters as draw_parameters,
+    monte_carlo as monte_carlo,
+    summarize as summarize,
+)

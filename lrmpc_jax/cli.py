@@ -33,12 +33,28 @@ def _cmd_demo(args):
     print(f"mean |X - X_ref| = {float(np.mean(np.abs(traj.error))):.4f}; wrote {path}")
 
 
+def _cmd_reproduce(args):
+    from .reproduce import reproduce
+
+    s = reproduce(out=args.out, runs=args.runs, quick=args.quick, seed=args.seed, progress=not args.no_progress)
+    with open(f"{args.out}/report.md") as f:
+        print(f.read())
+    print(f"wrote figures, tables and summary.json to {args.out} in {s['total_wall_time_s']:.1f} s")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lrmpc", description="lrmpc_jax: linearized min-max robust MPC in JAX")
     sub = p.add_subparsers(dest="cmd")
     d = sub.add_parser("demo", help="one NMPC closed loop on the paper's problem, with its plot")
     d.add_argument("--out", default="results", help="output folder (default ./results)")
     d.set_defaults(func=_cmd_demo)
+    r = sub.add_parser("reproduce", help="the paper's study (SPEC section 5): figures 1-7, tables III-IV, summary.json")
+    r.add_argument("--out", default="results", help="output folder (default ./results)")
+    r.add_argument("--runs", type=int, default=100, help="Monte-Carlo runs (default 100)")
+    r.add_argument("--quick", action="store_true", help="10 runs, fewer timing samples: well under a minute")
+    r.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.set_defaults(func=_cmd_reproduce)
     return p
 
 

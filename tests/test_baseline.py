@@ -76,6 +76,19 @@ def _agree(sol_b, sol_j):
 # ---------------------------------------------------------------------------
 
 
+def test_baseline_imports_no_jax():
+    """The baseline shares no code with the JAX package: it imports numpy, scipy and the stdlib only."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(sb))
+    mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    mods |= {(n.module or "").split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 0}
+    relative = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level > 0]
+    assert mods <= {"__future__", "dataclasses", "itertools", "time", "typing", "numpy", "scipy"}, mods
+    assert not relative, relative
+
+
 def test_problem_data_reads_the_problem(prob, data):
     assert (data.Np, data.n_sub) == (5, 50)
     np.testing.assert_array_equal(data.theta_nom, np.asarray(prob.theta_nom))

@@ -40,9 +40,9 @@ What a careful user does, and this module does:
   exactly by ``scipy.optimize.lsq_linear(method="bvls")`` on its
   least-squares form. The hard case (``lambda* = lambda_min``, SPEC section 3
   note iv) is handled explicitly: the limit ``lambda -> lambda_min+`` is the
-  box QP with the added equality ``u_1^T C^T W (A z - b) = 0``, solved with
-  SLSQP and compared with the interior minimum of the search; the smaller
-  value wins.
+  box QP with the added equality ``u_1^T C^T W (A z - b) = 0``; when the
+  search runs into the left edge of its bracket it is solved with SLSQP and
+  compared with the search's best value; the smaller value wins.
 
 Every controller has ``solve(x, u_ref, y_ref, w=None, warm=None)`` with the
 same conventions as the JAX controllers (``warm``: ``None`` -> clipped
@@ -59,7 +59,6 @@ import time
 from typing import Any, Callable, List, Optional
 
 import numpy as np
-import scipy.linalg
 import scipy.optimize as so
 
 #: Growth signs of the Droop parameters [rho_m, K_s, mu_bar, K_Q, K_sI, K_iI]:
@@ -550,7 +549,8 @@ class RRLSResult:
         z: [n] minimiser; lam: lambda*; value: the robust value J(lambda*).
         lam_min: ||C^T W C||; hard: lambda* = lambda_min (the limit lambda -> lambda_min+).
         interior_value, interior_lam: the best J(lambda) found by the scalar search.
-        hard_value: J(lambda_min+) (inf when the hard-case equality is infeasible in the box).
+        hard_value: J(lambda_min+) (inf when the hard-case equality is infeasible in the
+            box, or when it was not needed: the search found an interior minimum).
         on_edge: the search ended within a few ``xatol`` of its bracket's edge
             ("left" / "right", or "" when inside).
         nfev: box QPs solved by the search; converged: the search and chosen QP succeeded.
@@ -596,9 +596,11 @@ def rrls_scipy(A, b, C, V, W, gamma, lo, hi, *, xatol=1e-5, delta_lo_rel=1e-12,
 
     The hard case (SPEC section 3 note iv): as delta -> 0+ the top-eigenspace rows
     force P_top z = q_top, so J(lambda_min+) is the box QP with that equality
-    (and lambda_min gamma^2, and the other eigen-directions as usual); it is
-    solved with SLSQP. When it is feasible and not worse than the interior
-    minimum of the search, the answer is that limit and lam = lambda_min. (The
+    (and lambda_min gamma^2, and the other eigen-directions as usual). J is
+    convex in lambda, so this limit can only be optimal when the search runs
+    into its left edge; then it is solved with SLSQP and compared with the
+    search's best value: when it is feasible and not worse, the answer is that
+    limit and lam = lambda_min. (The
     literal pseudo-inverse at lambda_min — dropping the top rows without the
     equality — would give the nominal answer instead.)
 
@@ -679,8 +681,10 @@ def rrls_scipy(A, b, C, V, W, gamma, lo, hi, *, xatol=1e-5, delta_lo_rel=1e-12,
         edge = "right"
 
     # ---- the hard case: the limit lambda -> lambda_min+ as an equality-constrained box QP
+    # J is convex in lambda, so an interior minimum of the search rules the hard
+    # case out; it is only a candidate when the search ran into the left edge.
     J_hard, z_hard = np.inf, None
-    if hard_case:
+    if hard_case and edge == "left":
         rest = ~top
         wr = 1.0 / np.sqrt(gap[rest])
         R0 = np.vstack([R_base, wr[:, None] * P[rest]])

@@ -76,9 +76,16 @@ def gauss_newton_sqp(prob, cost_and_model, x, u0, *, maxiter, tol):
         d = qp.z
         slope = g @ d
 
+        # The cost carries rounding noise of ~1e-13 relative (Np * n_sub RK4 steps).
+        # Below a predicted decrease of 1e-12 relative the Armijo test cannot decide
+        # (it would accept or reject at random): there the Gauss-Newton step is
+        # taken in full, without line search (the local model is accurate that
+        # close), and the iteration stops.
+        resolvable = -slope > 1e-12 * (1.0 + jnp.abs(c))
+
         def ls_cond(a):
             alpha, c_new = a
-            return (c_new > c + 1e-4 * alpha * slope + 1e-15 * jnp.abs(c)) & (alpha > 1e-6)
+            return resolvable & (c_new > c + 1e-4 * alpha * slope + 1e-15 * jnp.abs(c)) & (alpha > 1e-6)
 
         def ls_body(a):
             alpha, _ = a
@@ -86,16 +93,13 @@ def gauss_newton_sqp(prob, cost_and_model, x, u0, *, maxiter, tol):
             return alpha, cost_only(s.u + alpha * d)
 
         alpha, c_new = lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0), cost_only(s.u + d)))
-        accept = c_new <= c + 1e-15 * jnp.abs(c) + 1e-300
+        accept = (c_new <= c + 1e-15 * jnp.abs(c) + 1e-300) | ~resolvable
         step = jnp.where(accept, alpha, 0.0) * d
         u_new = jnp.clip(s.u + step, lo, hi)
         small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(s.u)))
-        # a predicted decrease below the cost's rounding level cannot be resolved:
-        # the iterate is optimal to machine precision
-        tiny = -slope <= 1e-14 * (1.0 + jnp.abs(c))
-        done = small | tiny | (kkt <= tol * (1.0 + jnp.abs(g).max())) | ~accept
+        done = small | ~resolvable | (kkt <= tol * (1.0 + jnp.abs(g).max())) | ~accept
         return S(u_new, jnp.where(accept, c_new, c), s.it + 1, s.qp_it + qp.iterations, done, kkt,
-                 (~accept) & ~small & ~tiny)
+                 (~accept) & ~small)
 
     s0 = S(u0, cost_only(u0), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False),
            jnp.asarray(jnp.inf), jnp.asarray(False))

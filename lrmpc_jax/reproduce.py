@@ -1,0 +1,258 @@
+"""The paper's study end to end (SPEC section 5): figures, tables and a JSON summary.
+
+``lrmpc reproduce`` calls :func:`reproduce`. Every number written comes from a
+run made here; the paper's values are printed beside them for comparison only.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import time
+from typing import Dict
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: The paper's reported values (Tables III-IV, section 6.3).
+PAPER_TABLE3 = {  # seconds per sample, MATLAB on a PC: (min, mean, max)
+    "NMPC": (1e-5, 0.014, 0.29),
+    "RNMPC": (0.55, 1.85, 19.31),
+    "LRMPC": (1e-5, 0.01, 0.09),
+}
+PAPER_TABLE4 = {"NMPC": (-0.07, 0.219), "LRMPC": (-0.05, 0.014)}  # mean, std of per-run mean(X - X_ref)
+PAPER_LIGHT = {"NMPC": 0.8, "LRMPC": 0.3, "RNMPC": "smallest"}  # steady tracking error
+
+
+def _controllers(prob, quick: bool):
+    import lrmpc_jax as lj
+
+    ctrls = {"NMPC": lj.NMPC(prob), "LRMPC": lj.LRMPC(prob)}
+    if hasattr(lj, "RNMPC"):
+        ctrls["RNMPC"] = lj.RNMPC(prob)
+    return dict(sorted(ctrls.items(), key=lambda kv: ["NMPC", "RNMPC", "LRMPC"].index(kv[0])))
+
+
+def _write_table(out, name, header, rows):
+    with open(os.path.join(out, name + ".csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
+    with open(os.path.join(out, name + ".md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return "\n".join(lines)
+
+
+def _time_solves(ctrl, xs, U, Yr):
+    """Per-sample solve times (s) of ``ctrl.solve`` on recorded states, after compilation."""
+    sol = ctrl.solve(xs[0], U[0], Yr[0])
+    jax.block_until_ready(ctrl.solve(xs[0], U[0], Yr[0], warm=sol))  # compile the warm-start variant too
+    times = []
+    warm = None
+    for k in range(xs.shape[0]):
+        t0 = time.perf_counter()
+        sol = ctrl.solve(xs[k], U[k], Yr[k], warm=warm)
+        jax.block_until_ready(sol)
+        times.append(time.perf_counter() - t0)
+        warm = sol
+    return np.asarray(times)
+
+
+def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: int = 0, progress: bool = True) -> Dict:
+    """Run scenarios 1-4 of SPEC section 5 and write figures/tables/summary to ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tqdm.auto import tqdm
+
+    import lrmpc_jax as lj
+
+    os.makedirs(out, exist_ok=True)
+    prob = lj.paper_problem()
+    steps = 144
+    if quick:
+        runs = min(runs, 10)
+    ctrls = _controllers(prob, quick)
+    key = jax.random.PRNGKey(seed)
+    theta_real = lj.theta_real(prob)
+    ref = lj.case1_references(prob, steps)
+    summary = {"settings": {"seed": seed, "runs": runs, "steps": steps, "quick": quick, "Np": prob.Np,
+                            "Ts_days": prob.Ts, "Td_days": prob.Td, "noise_std": 0.1,
+                            "theta_nom": np.asarray(prob.theta_nom).tolist(),
+                            "theta_real": np.asarray(theta_real).tolist(),
+                            "case1_D_ref": [list(p) for p in lj.CASE1_D_REF],
+                            "controllers": list(ctrls), "machine": _machine()}}
+    tasks = ["scenario 1: setpoint tracking", "scenario 2: computation time", "scenario 3: Monte-Carlo",
+             "scenario 4: light disturbance", "figures"]
+    bar = tqdm(total=len(tasks) * len(ctrls), disable=not progress, desc="reproduce", unit="run")
+    t_start = time.perf_counter()
+
+    # ---------------- scenario 1
+    bar.set_description(tasks[0])
+    s1 = {}
+    for name, c in ctrls.items():
+        tr = lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=steps, theta_plant=theta_real,
+                         key=jax.random.fold_in(key, 11), noise_std=0.1)
+        s1[name] = jax.device_get(tr)
+        bar.update()
+    summary["scenario1"] = {n: {"mean_abs_error": float(np.mean(np.abs(t.error))),
+                                "mean_error": float(np.mean(t.error)),
+                                "rms_error": float(np.sqrt(np.mean(t.error ** 2))),
+                                "failed_solves": int(np.sum(~np.asarray(t.info.converged)))}
+                            for n, t in s1.items()}
+
+    # ---------------- scenario 2 (Table III): per-sample time on the scenario-1 states
+    bar.set_description(tasks[1])
+    idx = np.arange(steps)[:, None] + np.arange(prob.Np)[None, :]
+    U, Yr = np.asarray(ref.u_ref)[idx], np.asarray(ref.y_ref)[idx]
+    rows3, s2 = [], {}
+    for name, c in ctrls.items():
+        xs = np.asarray(s1[name].x[:-1]).copy()
+        xs[:, 0] = np.asarray(s1[name].y)  # the measured state the controller saw
+        n_t = 24 if quick else steps
+        ts = _time_solves(c, jnp.asarray(xs[:n_t]), jnp.asarray(U[:n_t]), jnp.asarray(Yr[:n_t]))
+        s2[name] = {"min_s": float(ts.min()), "mean_s": float(ts.mean()), "median_s": float(np.median(ts)),
+                    "max_s": float(ts.max()), "samples": int(ts.size)}
+        p = PAPER_TABLE3.get(name, (np.nan,) * 3)
+        rows3.append([name, ts.min(), ts.mean(), ts.max(), p[0], p[1], p[2], p[1] / ts.mean()])
+        bar.update()
+    summary["table3_timing"] = s2
+    t3 = _write_table(out, "table3_timing", ["controller", "min [s]", "mean [s]", "max [s]", "paper min [s]",
+                                             "paper mean [s]", "paper max [s]", "paper mean / ours"], rows3)
+
+    # ---------------- scenario 3 (Table IV): Monte-Carlo, paired draws
+    bar.set_description(tasks[2])
+    mc = {}
+    for name, c in ctrls.items():
+        t0 = time.perf_counter()
+        r = lj.monte_carlo(c, jax.random.fold_in(key, 33), n_runs=runs, spread=0.3, steps=steps,
+                           u_ref=ref.u_ref, y_ref=ref.y_ref, noise_std=0.1)
+        jax.block_until_ready(r)
+        mc[name] = (jax.device_get(r), time.perf_counter() - t0)
+        bar.update()
+    rows4, s3 = [], {}
+    for name, (r, dt) in mc.items():
+        s = lj.summarize(r)
+        s["wall_time_s_incl_compile"] = dt
+        s3[name] = s
+        p = PAPER_TABLE4.get(name, (np.nan, np.nan))
+        rows4.append([name, s["mean_of_mean_error"], s["std_of_mean_error"], p[0], p[1], s["failed_solves"],
+                      s["total_solves"]])
+    summary["table4_montecarlo"] = s3
+    t4 = _write_table(out, "table4_montecarlo", ["controller", "mean of mean(X-X_ref)", "std of mean(X-X_ref)",
+                                                 "paper mean", "paper std", "failed solves", "solves"], rows4)
+
+    # ---------------- scenario 4: day/night light on the plant, model at I_opt, X_ref = 25
+    bar.set_description(tasks[3])
+    _, D_e = lj.equilibrium(prob, 25.0)
+    s4, s4_tr = {}, {}
+    for name, c in ctrls.items():
+        res = {}
+        for label, th in (("theta_real", theta_real), ("theta_nom", prob.theta_nom)):
+            tr = lj.simulate(c, prob.x0, D_e, 25.0, steps=steps, theta_plant=th, light=lj.day_night_light,
+                             key=jax.random.fold_in(key, 44), noise_std=0.1)
+            tr = jax.device_get(tr)
+            e = np.asarray(tr.error)
+            half = steps // 2
+            res[label] = {"mean_abs_error_day": float(np.mean(np.abs(e))),
+                          "steady_error_second_half": float(np.mean(np.abs(e[half:]))),
+                          "mean_abs_error_first_half": float(np.mean(np.abs(e[:half]))),
+                          "failed_solves": int(np.sum(~np.asarray(tr.info.converged)))}
+            if label == "theta_real":
+                s4_tr[name] = tr
+        s4[name] = res
+        bar.update()
+    summary["scenario4_light"] = s4
+    rows_l = [[n, s4[n]["theta_real"]["mean_abs_error_day"], s4[n]["theta_real"]["steady_error_second_half"],
+               s4[n]["theta_nom"]["mean_abs_error_day"], str(PAPER_LIGHT.get(n, ""))] for n in ctrls]
+    tl = _write_table(out, "light_disturbance", ["controller", "mean |e| (theta_real)",
+                                                 "mean |e| t>0.5 d (theta_real)", "mean |e| (theta_nom)",
+                                                 "paper steady error"], rows_l)
+
+    # ---------------- figures
+    bar.set_description(tasks[4])
+    colors = {"NMPC": "tab:red", "RNMPC": "tab:green", "LRMPC": "tab:blue"}
+    t = np.asarray(s1["NMPC"].t)
+    figs = {}
+
+    def save(fig, fname):
+        p = os.path.join(out, fname)
+        fig.tight_layout()
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        figs[fname] = p
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for n, tr in s1.items():
+        ax.plot(t[1:], np.asarray(tr.x)[1:, 0], color=colors[n], label=n)
+    ax.plot(t[1:], np.asarray(ref.y_ref)[:steps], "k--", label="X_ref")
+    ax.set(xlabel="t [d]", ylabel="X [µm³/L]", title="Fig. 1: setpoint tracking (θ_real plant, σ = 0.1)")
+    ax.legend()
+    save(fig, "fig1_tracking_X.png")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for n, tr in s1.items():
+        ax.step(t[:-1], np.asarray(tr.u), where="post", color=colors[n], label=n)
+    ax.step(t[:-1], np.asarray(ref.u_ref)[:steps], "k--", where="post", label="D_ref")
+    ax.set(xlabel="t [d]", ylabel="D [1/d]", title="Fig. 2: dilution rate")
+    ax.legend()
+    save(fig, "fig2_tracking_D.png")
+    mc_names = [n for n in ("NMPC", "LRMPC") if n in mc]
+    fig, axs = plt.subplots(1, len(mc_names), figsize=(10, 4), sharey=True)
+    for a, n in zip(np.atleast_1d(axs), mc_names):
+        a.plot(t[1:], np.asarray(mc[n][0].error).T, color=colors[n], alpha=0.15, lw=0.7)
+        a.set(title=f"Fig. 3: {n}, {runs} runs", xlabel="t [d]")
+    np.atleast_1d(axs)[0].set_ylabel("X - X_ref")
+    save(fig, "fig3_montecarlo_error.png")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for n in mc:
+        ax.hist(np.asarray(mc[n][0].mean_error), bins=20, alpha=0.5, color=colors[n], label=n)
+    ax.set(xlabel="per-run mean(X - X_ref)", ylabel="runs", title="Fig. 4: Monte-Carlo mean tracking error")
+    ax.legend()
+    save(fig, "fig4_montecarlo_hist.png")
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.plot(t, np.asarray(lj.day_night_light(jnp.asarray(t))), label="plant light")
+    ax.axhline(float(prob.w[1]), color="k", ls="--", label="model light I_opt")
+    ax.set(xlabel="t [d]", ylabel="I [µE m⁻² s⁻¹]", title="Fig. 5: light disturbance")
+    ax.legend()
+    save(fig, "fig5_light.png")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for n, tr in s4_tr.items():
+        ax.plot(t[1:], np.asarray(tr.x)[1:, 0], color=colors[n], label=n)
+    ax.axhline(25.0, color="k", ls="--", label="X_ref")
+    ax.set(xlabel="t [d]", ylabel="X", title="Fig. 6: light disturbance, X (θ_real plant)")
+    ax.legend()
+    save(fig, "fig6_light_X.png")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for n, tr in s4_tr.items():
+        ax.step(t[:-1], np.asarray(tr.u), where="post", color=colors[n], label=n)
+    ax.set(xlabel="t [d]", ylabel="D [1/d]", title="Fig. 7: light disturbance, D")
+    ax.legend()
+    save(fig, "fig7_light_D.png")
+    bar.update(len(ctrls))
+    bar.close()
+
+    summary["figures"] = figs
+    summary["total_wall_time_s"] = time.perf_counter() - t_start
+    with open(os.path.join(out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    report = (f"# lrmpc_jax reproduction ({'quick' if quick else 'full'})\n\n## Scenario 1 (setpoint tracking)\n\n"
+              + _write_table(out, "scenario1_tracking", ["controller", "mean |X-X_ref|", "mean X-X_ref", "failed solves"],
+                             [[n, v["mean_abs_error"], v["mean_error"], v["failed_solves"]]
+                              for n, v in summary["scenario1"].items()])
+              + "\n\n## Table III (per-sample time)\n\n" + t3 + "\n\n## Table IV (Monte-Carlo)\n\n" + t4
+              + "\n\n## Light disturbance\n\n" + tl + "\n")
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write(report)
+    return summary
+
+
+def _machine():
+    return {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
+            "jax": jax.__version__, "backend": jax.default_backend(), "devices": len(jax.devices())}
