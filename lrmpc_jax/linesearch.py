@@ -41,7 +41,7 @@ class GoldenState(NamedTuple):
     fd: jax.Array
 
 
-def golden_section(f: Callable, lower, upper, *, iterations: int = 40, f_lower=None, f_upper=None) -> GoldenResult:
+def golden_section(f: Callable, lower, upper, *, iterations: int = 40, f_lower=None, f_upper=None, carry=None) -> GoldenResult:
     """Minimise a unimodal ``f`` on ``[lower, upper]`` by golden-section search.
 
     Each iteration shrinks the bracket by 0.618 at one evaluation of ``f``; the
@@ -50,32 +50,41 @@ def golden_section(f: Callable, lower, upper, *, iterations: int = 40, f_lower=N
     edge are found and flagged.
 
     Args:
-        f: scalar function of a scalar (traceable).
+        f: scalar function of a scalar (traceable); with ``carry`` given,
+            ``f(x, carry) -> (value, carry)`` threads a state from one evaluation to
+            the next (e.g. the previous QP solution as a warm start).
         lower, upper: bracket (``lower < upper``).
         iterations: number of shrink steps (static).
+        carry: optional initial carry.
 
     Returns:
         :class:`GoldenResult`.
     """
     lower = jnp.asarray(lower, jnp.float64)
     upper = jnp.asarray(upper, jnp.float64)
+    use_carry = carry is not None
+    fc_ = f if use_carry else (lambda x, c: (f(x), c))
     c = upper - INV_PHI * (upper - lower)
     d = lower + INV_PHI * (upper - lower)
-    st = GoldenState(lower, upper, c, d, f(c), f(d))
+    f_c, carry = fc_(c, carry)
+    f_d, carry = fc_(d, carry)
+    st = (GoldenState(lower, upper, c, d, f_c, f_d), carry)
 
-    def body(_, s):
+    def body(_, sc):
+        s, cr = sc
         left = s.fc <= s.fd  # minimum in [a, d]
         a = jnp.where(left, s.a, s.c)
         b = jnp.where(left, s.d, s.b)
         c_new = jnp.where(left, b - INV_PHI * (b - a), s.d)
         d_new = jnp.where(left, s.c, a + INV_PHI * (b - a))
         x_eval = jnp.where(left, c_new, d_new)
-        fx = f(x_eval)
+        fx, cr = fc_(x_eval, cr)
         fc = jnp.where(left, fx, s.fd)
         fd = jnp.where(left, s.fc, fx)
-        return GoldenState(a, b, c_new, d_new, fc, fd)
+        return GoldenState(a, b, c_new, d_new, fc, fd), cr
 
-    st = lax.fori_loop(0, iterations, body, st)
+    st, carry = lax.fori_loop(0, iterations, body, st)
+    f = (lambda x: fc_(x, carry)[0])
     fl = f(lower) if f_lower is None else f_lower
     fu = f(upper) if f_upper is None else f_upper
     xm = jnp.where(st.fc <= st.fd, st.c, st.d)

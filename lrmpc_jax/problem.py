@@ -80,7 +80,7 @@ class Problem:
         """
         if "Np" in changes:
             Np = changes["Np"]
-            if not isinstance(Np, (int, np.integer)) or Np < 1:
+            if not isinstance(Np, (int, np.integer)) or isinstance(Np, bool) or Np < 1:
                 raise ValueError(f"`Np` must be an integer >= 1, got {Np!r}")
             for k in ("V", "W"):
                 if k not in changes:
@@ -167,14 +167,15 @@ def paper_problem(**overrides) -> Problem:
         (5, 50)
     """
     Np = overrides.get("Np", 5)
+    Np_ok = isinstance(Np, (int, np.integer)) and not isinstance(Np, bool) and Np >= 1
     theta_nom = np.asarray(overrides.get("theta_nom", DROOP_THETA_NOM), dtype=np.float64)
     base = dict(
         model=DROOP,
         Np=Np,
         Ts=TS_PAPER,
         Td=TD_PAPER,
-        V=np.eye(Np) if isinstance(Np, (int, np.integer)) and Np >= 1 else None,
-        W=np.eye(Np) if isinstance(Np, (int, np.integer)) and Np >= 1 else None,
+        V=np.eye(Np) if Np_ok else None,
+        W=np.eye(Np) if Np_ok else None,
         u_min=0.0,
         u_max=1.6,
         theta_nom=theta_nom,

@@ -171,7 +171,14 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: int = 40, se
 
     def search_fn():
         if search == "golden":
-            return golden_section(f, t_lo, t_hi, iterations=iterations, f_lower=J_lo)
+            # thread the QP solution through the search: neighbouring lambdas share
+            # their active set, so each warm-started QP takes ~1 iteration
+            def f_warm(t, z_prev):
+                qp, J, _ = _lower_level(prep, lo, hi, t, z_prev, qp_maxiter)
+                return J, lax.stop_gradient(qp.z)
+
+            return golden_section(f_warm, t_lo, t_hi, iterations=iterations, f_lower=J_lo,
+                                  carry=lax.stop_gradient(qp_lo.z))
         return grid_search(f, t_lo, t_hi, iterations=iterations)
 
     if search not in ("golden", "grid"):

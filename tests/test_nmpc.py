@@ -146,7 +146,8 @@ def test_cases_exercise_active_bounds(prob):
 
 
 def test_warm_start_from_optimum(prob, ctrl, solutions):
-    """warm = the optimum itself (as an array): same answer, no more iterations."""
+    """warm = the optimum itself (an [Np] array, used as given): the same answer, no more
+    iterations."""
     for k in range(0, N_CASES, 2):
         x, u_ref, y_ref = make_case(prob, k)
         cold = solutions[k]
@@ -154,6 +155,23 @@ def test_warm_start_from_optimum(prob, ctrl, solutions):
         np.testing.assert_allclose(np.asarray(warm.u), np.asarray(cold.u), atol=1e-8)
         assert int(warm.iterations) <= int(cold.iterations)
         assert bool(warm.converged)
+
+
+def test_solve_with_other_light_matches_scipy(prob, ctrl):
+    """The model's w can be overridden per solve (here a lower light)."""
+    x, u_ref, y_ref = make_case(prob, 0)
+    w = np.array([100.0, 400.0])
+    sol = ctrl.solve(x, u_ref, y_ref, w=w)
+    fg, cost = _numpy_cost_and_grad(prob.replace(w=w), x, u_ref, y_ref)
+    r = scipy.optimize.minimize(fg, np.clip(u_ref, 0, 1.6), jac=True, method="SLSQP", bounds=[(0.0, 1.6)] * 5,
+                                options={"ftol": 1e-14, "maxiter": 200})
+    assert bool(sol.converged)
+    assert np.max(np.abs(np.asarray(sol.u) - r.x)) <= U_ATOL
+    assert abs(cost(np.asarray(sol.u)) - r.fun) <= COST_RTOL * r.fun
+    assert np.max(np.abs(np.asarray(sol.u) - np.asarray(ctrl.solve(x, u_ref, y_ref).u))) > 1e-3
+    # w = prob.w given explicitly is the default
+    same = ctrl.solve(x, u_ref, y_ref, w=np.asarray(prob.w))
+    np.testing.assert_array_equal(np.asarray(same.u), np.asarray(ctrl.solve(x, u_ref, y_ref).u))
 
 
 def test_warm_start_from_previous_sample(prob, ctrl, solutions):
@@ -186,6 +204,7 @@ def test_vmap_and_jit_equal_single_solves(prob, ctrl, solutions):
         assert bool(batched.converged[i])
 
 
+@pytest.mark.slow  # one more compilation (maxiter is static)
 def test_maxiter_one_reports_not_converged(prob):
     x, u_ref, y_ref = make_case(prob, 0)
     sol = lj.NMPC(prob, maxiter=1).solve(x, u_ref, y_ref)
@@ -193,16 +212,3 @@ def test_maxiter_one_reports_not_converged(prob):
     assert int(sol.status) == RESULTS.MAX_STEPS_REACHED
     u = np.asarray(sol.u)
     assert np.all(u >= 0.0) and np.all(u <= 1.6)
-
-
-def test_solve_with_other_light_matches_scipy(prob, ctrl):
-    """The model's w can be overridden per solve (e.g. a different light)."""
-    x, u_ref, y_ref = make_case(prob, 0)
-    w = np.array([100.0, 400.0])
-    sol = ctrl.solve(x, u_ref, y_ref, w=w)
-    p2 = prob.replace(w=w)
-    fg, cost = _numpy_cost_and_grad(p2, x, u_ref, y_ref)
-    r = scipy.optimize.minimize(fg, np.clip(u_ref, 0, 1.6), jac=True, method="SLSQP", bounds=[(0.0, 1.6)] * 5,
-                                options={"ftol": 1e-14, "maxiter": 200})
-    assert np.max(np.abs(np.asarray(sol.u) - r.x)) <= U_ATOL
-    assert abs(cost(np.asarray(sol.u)) - r.fun) <= COST_RTOL * r.fun

@@ -22,6 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .. import _checks
 from ..sensitivity import check_mpc_inputs
 
 
@@ -59,8 +60,8 @@ class ControllerMixin:
         """
         prob = self.prob
         check_mpc_inputs(prob, x, u_ref, y_ref, w)
-        if warm is not None and not hasattr(warm, "u"):
-            check_mpc_inputs(prob, jnp.asarray(prob.x0), warm, None, None)
+        if warm is not None and not hasattr(warm, "u") and _checks.is_concrete(warm):
+            _checks.check_array("warm", warm, (prob.Np,))
         f64 = lambda a: None if a is None else jnp.asarray(a, jnp.float64)  # noqa: E731
         return _jit_solve(self, f64(x), f64(u_ref), f64(y_ref), f64(w), warm)
 
