@@ -42,6 +42,93 @@ def _cmd_reproduce(args):
     print(f"wrote figures, tables and summary.json to {args.out} in {s['total_wall_time_s']:.1f} s")
 
 
+_CTRL_CHOICES = ("nmpc", "lrmpc", "lrmpc-ellipsoid", "rnmpc", "rnmpc-vertices")
+
+
+def make_controller(name, prob):
+    """Controller from a command-line name (see ``_CTRL_CHOICES``)."""
+    import lrmpc_jax as lj
+
+    if name == "nmpc":
+        return lj.NMPC(prob)
+    if name == "lrmpc":
+        return lj.LRMPC(prob)
+    if name == "lrmpc-ellipsoid":
+        return lj.LRMPC(prob, uncertainty="ellipsoid")
+    if name == "rnmpc":
+        return lj.RNMPC(prob)
+    if name == "rnmpc-vertices":
+        return lj.RNMPC(prob, scenarios="vertices")
+    raise SystemExit(f"unknown controller {name!r}; choose from {', '.join(_CTRL_CHOICES)}")
+
+
+def _cmd_montecarlo(args):
+    import csv
+    import json
+    import os
+    import time
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import jax
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    import lrmpc_jax as lj
+
+    prob = lj.paper_problem()
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    ctrls = {n: make_controller(n, prob) for n in names}
+    light = lj.day_night_light if args.light == "day-night" else None
+    os.makedirs(args.out, exist_ok=True)
+    key = jax.random.PRNGKey(args.seed)
+    results, summary = {}, {"settings": vars(args).copy()}
+    summary["settings"].pop("func", None)
+    for n in tqdm(names, desc="monte-carlo", unit="controller"):
+        t0 = time.perf_counter()
+        r = lj.monte_carlo(ctrls[n], key, n_runs=args.runs, spread=args.spread, steps=args.steps, light=light,
+                           noise_std=args.noise, chunk_size=args.chunk_size)
+        jax.block_until_ready(r)
+        results[n] = jax.device_get(r)
+        summary[n] = lj.summarize(results[n]) | {"wall_time_s_incl_compile": time.perf_counter() - t0}
+    with open(os.path.join(args.out, "montecarlo_runs.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["controller", "run"] + list(prob.model.theta_names) + ["mean_error", "rms_error", "max_abs_error",
+                                                                         "failed_solves", "fallbacks"])
+        for n, r in results.items():
+            for i in range(r.theta.shape[0]):
+                w.writerow([n, i, *np.asarray(r.theta[i]).tolist(), float(r.mean_error[i]), float(r.rms_error[i]),
+                            float(r.max_abs_error[i]), int(r.failures[i]), int(r.fallbacks[i])])
+    lines = ["| controller | runs | mean of mean(e) | std of mean(e) | mean RMS | max abs | failed solves | time [s] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for n in names:
+        s = summary[n]
+        lines.append(f"| {n} | {s['n_runs']} | {s['mean_of_mean_error']:.4g} | {s['std_of_mean_error']:.4g} | "
+                     f"{s['mean_rms_error']:.4g} | {s['max_abs_error']:.4g} | {s['failed_solves']} / {s['total_solves']} | "
+                     f"{s['wall_time_s_incl_compile']:.2f} |")
+    table = "\n".join(lines)
+    with open(os.path.join(args.out, "montecarlo.md"), "w") as f:
+        f.write(table + "\n")
+    with open(os.path.join(args.out, "montecarlo.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
+    for n, r in results.items():
+        e = np.asarray(r.error)
+        t = np.asarray(r.t[0, 1:])
+        axs[0].plot(t, np.median(e, 0), label=f"{n} median")
+        axs[0].fill_between(t, np.percentile(e, 5, 0), np.percentile(e, 95, 0), alpha=0.2)
+        axs[1].hist(np.asarray(r.mean_error), bins=30, alpha=0.5, label=n)
+    axs[0].set(xlabel="t [d]", ylabel="X - X_ref", title="tracking error (median, 5-95 %)")
+    axs[1].set(xlabel="per-run mean(X - X_ref)", ylabel="runs")
+    axs[0].legend(); axs[1].legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, "montecarlo.png"), dpi=120)
+    print(table)
+    print(f"wrote montecarlo.md/.json/.png and montecarlo_runs.csv to {args.out}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lrmpc", description="lrmpc_jax: linearized min-max robust MPC in JAX")
     sub = p.add_subparsers(dest="cmd")
@@ -55,7 +142,34 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_reproduce)
+    m = sub.add_parser("montecarlo", help="Monte-Carlo closed loops (one vmapped call per controller)")
+    m.add_argument("--controllers", default="nmpc,lrmpc", help=f"comma list from {', '.join(_CTRL_CHOICES)}")
+    m.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
+    m.add_argument("--spread", type=float, default=0.3, help="relative half-width of the parameter draws (0.3)")
+    m.add_argument("--steps", type=int, default=144, help="samples per run (default 144 = 1 day)")
+    m.add_argument("--noise", type=float, default=0.1, help="measurement noise std on X (default 0.1)")
+    m.add_argument("--light", choices=("constant", "day-night"), default="constant", help="plant light profile")
+    m.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    m.add_argument("--chunk-size", type=int, default=None, help="runs per jitted call (bounds memory)")
+    m.add_argument("--out", default="results/montecarlo", help="output folder")
+    m.set_defaults(func=_cmd_montecarlo)
     return p
+
+
+def _enable_compilation_cache():
+    """Persist XLA compilations between command-line runs (set LRMPC_NO_CACHE=1 to disable)."""
+    import os
+
+    if os.environ.get("LRMPC_NO_CACHE"):
+        return
+    import jax
+
+    path = os.environ.get("LRMPC_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "lrmpc_jax", "xla"))
+    try:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    except Exception:  # an older/newer JAX without these options: run uncached
+        pass
 
 
 def main(argv=None) -> int:
@@ -64,6 +178,7 @@ def main(argv=None) -> int:
     if not getattr(args, "cmd", None):
         p.print_help()
         return 0
+    _enable_compilation_cache()
     args.func(args)
     return 0
 

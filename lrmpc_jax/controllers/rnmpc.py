@@ -40,7 +40,9 @@ cost below the worst case, so their multipliers are zero, and the line search
 always evaluates every scenario, so F decreases monotonically.
 
 Stopping: the step is below ``tol`` (relative) or the predicted decrease is at
-the rounding level of F. Warm start (Remark 3 of the paper): from a previous
+the rounding level of F (about 1e-13 (1 + F + sqrt(F tr W) max|Y|): the RK4
+outputs carry ~1e-14 relative error; below that the line search cannot resolve
+a decrease). Warm start (Remark 3 of the paper): from a previous
 solution, the shifted optimum and its scenario multipliers (for the first
 Hessian); see :mod:`lrmpc_jax.controllers.base`.
 """
@@ -360,7 +362,10 @@ class RNMPC(ControllerMixin):
             f = e @ V @ e + jnp.sum(WR * R, axis=1)
             g = 2.0 * (V @ e + jnp.einsum("kij,ki->kj", J, WR))
             Hs = 2.0 * (V + jnp.einsum("kij,il,klm->kjm", J, W, J))
-            return f, g, Hs
+            # rounding level of the costs: the outputs carry ~1e-14 relative error
+            # after Np * n_sub RK4 steps, which enters Pi through 2 r'W dY
+            noise = 1e-13 * (1.0 + jnp.max(jnp.abs(f)) + jnp.sqrt(jnp.max(jnp.abs(f)) * jnp.trace(W)) * jnp.max(jnp.abs(Y)))
+            return f, g, Hs, noise
 
         class S(NamedTuple):
             u: jax.Array
@@ -379,7 +384,7 @@ class RNMPC(ControllerMixin):
                 idx = jnp.arange(n_s)
             else:
                 idx = lax.top_k(s.costs, K)[1]
-            f, g, Hs = models(s.u, idx)
+            f, g, Hs, noise = models(s.u, idx)
             lamK = s.lam[idx]
             tot = jnp.sum(lamK)
             lamK = jnp.where(tot > 0.5, lamK / jnp.where(tot > 0, tot, 1.0),
@@ -414,7 +419,7 @@ class RNMPC(ControllerMixin):
             # iterates are feasible and decrease the QP objective): take it, but
             # only a converged QP can certify optimality
             small = qp_ok & (jnp.max(jnp.abs(d)) <= self.tol * (1.0 + jnp.max(jnp.abs(s.u))))
-            tiny = qp_ok & (dec <= 1e-14 * (1.0 + jnp.abs(s.F)))
+            tiny = qp_ok & (dec <= noise)
             lam_full = jnp.zeros(n_s, dtype).at[idx].set(qp.lam)
             success = small | tiny
             return S(jnp.where(accept, u_t, s.u), jnp.where(accept, F_t, s.F), jnp.where(accept, c_t, s.costs),
