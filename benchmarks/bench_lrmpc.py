@@ -62,11 +62,20 @@ MACHINE = {
 }
 
 
+def machine():
+    """MACHINE plus the current load average (the benchmark machine may be shared)."""
+    try:
+        load = [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        load = None
+    return {**MACHINE, "loadavg_1_5_15": load}
+
+
 def emit(name, times, *, unit="ms", controller="LRMPC", implementation="jax-jit", **extra):
     """Print one JSON line; ``times`` is a list of values in ``unit``."""
     t = [float(v) for v in times]
     rec = {"name": name, "controller": controller, "implementation": implementation, "n": len(t),
-           "median": statistics.median(t), "min": min(t), "max": max(t), "unit": unit, "machine": MACHINE}
+           "median": statistics.median(t), "min": min(t), "max": max(t), "unit": unit, "machine": machine()}
     rec.update(extra)
     print(json.dumps(rec), flush=True)
     return rec
@@ -91,8 +100,12 @@ def first_call(f, *args):
 def closed_loop_states(prob, ctrl):
     """Measured states [y_k, Q_k, S_k] and windows of one scenario-1 loop (SPEC 5.1)."""
     refs = lj.case1_references(prob, steps=STEPS)
-    tr = lj.simulate(ctrl, prob.x0, refs.u_ref, refs.y_ref, steps=STEPS, theta_plant=lj.theta_real(prob),
-                     key=jax.random.PRNGKey(0), noise_std=0.1)
+    t0 = time.perf_counter()
+    tr = jax.block_until_ready(lj.simulate(ctrl, prob.x0, refs.u_ref, refs.y_ref, steps=STEPS,
+                                           theta_plant=lj.theta_real(prob), key=jax.random.PRNGKey(0),
+                                           noise_std=0.1))
+    emit("compile_lrmpc_simulate", [time.perf_counter() - t0], unit="s", steps=STEPS,
+         note="first lj.simulate call of the default LRMPC (trace + compile + one run)")
     xm = np.asarray(tr.x[:-1]).copy()
     xm[:, 0] = np.asarray(tr.y)
     Np = prob.Np
@@ -105,12 +118,13 @@ def per_state(f, args_list, reps):
     """Median over ``reps`` calls for each state (after one warm-up pass); and all raw times."""
     for a in args_list:
         jax.block_until_ready(f(*a))
-    meds, raw = [], []
+    meds, mins, raw = [], [], []
     for a in args_list:
         t = timeit(f, *a, reps=reps)
         meds.append(statistics.median(t))
+        mins.append(min(t))
         raw.extend(t)
-    return meds, raw
+    return meds, raw, mins
 
 
 def main(argv=None):
@@ -139,10 +153,11 @@ def main(argv=None):
 
     # ------------------------------------------------------------ one solve over the closed-loop states
     states = [(X[k], U[k], Y[k]) for k in range(n)]
-    meds, raw = per_state(solve, states, reps)
+    meds, raw, mins = per_state(solve, states, reps)
     med = statistics.median(meds)
     mx = max(meds)
     emit("lrmpc_solve", meds, n_states=n, reps_per_state=reps, max_single_call=max(raw),
+         median_of_per_state_min=statistics.median(mins), max_of_per_state_min=max(mins),
          mean=statistics.fmean(meds), median_hard=statistics.median([m for m, h in zip(meds, hard) if h]),
          median_interior=statistics.median([m for m, h in zip(meds, hard) if not h] or [float("nan")]),
          hard_fraction=float(hard.mean()), target_median_ms=0.3, target_max_ms=2.0,
@@ -152,7 +167,7 @@ def main(argv=None):
 
     Xn, Un, Yn = np.asarray(X), np.asarray(U), np.asarray(Y)
     pub = [(Xn[k], Un[k], Yn[k]) for k in range(0, n, 4)]
-    meds_p, _ = per_state(ctrl.solve, pub, reps)
+    meds_p, _, _ = per_state(ctrl.solve, pub, reps)
     emit("lrmpc_solve_public", meds_p, implementation="ctrl.solve (checks + jit)", n_states=len(pub),
          reps_per_state=reps)
 
@@ -178,6 +193,19 @@ def main(argv=None):
 
     data_j = jax.jit(rrls_data)
     rr = jax.jit(lambda *a: rrls_mod.rrls_core(*a, iterations=ctrl.iterations, search=ctrl.search))
+
+    # the batch of 100, split: vmapped linearisation and vmapped rrls_core
+    vlin = jax.jit(jax.vmap(lambda x, u: linearize_core(prob, x, u)))
+    vrr = jax.jit(jax.vmap(lambda *a: rrls_mod.rrls_core(*a, iterations=ctrl.iterations, search=ctrl.search)))
+    Db = jax.block_until_ready(jax.jit(jax.vmap(rrls_data))(Xb, Ub, Yb))
+    for f, a in ((vlin, (Xb, Ub)), (vrr, Db)):
+        jax.block_until_ready(f(*a))
+    tl = timeit(vlin, Xb, Ub, reps=max(reps, 15))
+    tr_ = timeit(vrr, *Db, reps=max(reps, 15))
+    emit("lrmpc_batch100_part_linearize", tl, implementation="jax-jit-vmap (piece alone)", batch=100,
+         share_of_batch_median=statistics.median(tl) / statistics.median(tb))
+    emit("lrmpc_batch100_part_rrls", tr_, implementation="jax-jit-vmap (piece alone)", batch=100,
+         share_of_batch_median=statistics.median(tr_) / statistics.median(tb))
     prep_j = jax.jit(rrls_mod._prepare)
 
     def final_qp(prep, lo, hi, t):
@@ -235,7 +263,9 @@ def main(argv=None):
         info = tr.info
         it, hc = np.asarray(info.iterations), np.asarray(info.hard_case)
         emit("lrmpc_closed_loop", ts, implementation=f"lj.simulate, search={search}, warm_qp={warm}",
-             search=search, warm_qp=warm, iterations_option=iters, steps=STEPS, compile_s=t_c,
+             search=search, warm_qp=warm, iterations_option=iters, steps=STEPS, first_call_s=t_c,
+             note="the default variant (golden, warm_qp) was compiled by compile_lrmpc_simulate"
+             if (search, warm, iters) == ("golden", True, 40) else "",
              per_sample_ms=statistics.median(ts) / STEPS,
              mean_J_evaluations=float(jnp.mean(info.iterations)),
              mean_J_evaluations_interior=float(it[~hc].mean()) if (~hc).any() else None,

@@ -84,9 +84,10 @@ def golden_section(f: Callable, lower, upper, *, iterations: int = 40, f_lower=N
         return GoldenState(a, b, c_new, d_new, fc, fd), cr
 
     st, carry = lax.fori_loop(0, iterations, body, st)
-    f = (lambda x: fc_(x, carry)[0])
-    fl = f(lower) if f_lower is None else f_lower
-    fu = f(upper) if f_upper is None else f_upper
+    # (a new name: rebinding ``f`` would make ``fc_`` call itself)
+    f_end = (lambda x: fc_(x, carry)[0])
+    fl = f_end(lower) if f_lower is None else f_lower
+    fu = f_end(upper) if f_upper is None else f_upper
     xm = jnp.where(st.fc <= st.fd, st.c, st.d)
     fm = jnp.minimum(st.fc, st.fd)
     cand_x = jnp.stack([lower, xm, upper])

@@ -184,7 +184,26 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: int = 40, se
     if search not in ("golden", "grid"):
         raise ValueError(f"`search` must be 'golden' or 'grid', got {search!r}")
     res = lax.cond(skip, edge, search_fn)
-    qp, J, lam = _lower_level(prep, lo, hi, res.x, z0, qp_maxiter)
+    # Differentiable lambda*: the search's comparisons carry no derivative, so in the
+    # interior case t* is refined by one Newton step on dJ/dt = 0 whose derivative is
+    # the implicit-function-theorem one, dt*/dp = -(d J_t/dp) / J_tt (value unchanged
+    # to first order, since J_t(t*) ~ 0). In the hard case t* = t_lo is a constant.
+    t_star = lax.stop_gradient(res.x)
+    z_star = lax.stop_gradient(qp_lo.z)
+
+    def dJ_dt(t):
+        qp_t, _, _ = _lower_level(prep, lo, hi, t, z_star, qp_maxiter)
+        return (prep.gamma2 - 0.25 * jnp.sum(jnp.where(prep.keep, qp_t.mu, 0.0) ** 2)) * prep.scale * jnp.exp(t)
+
+    d1, d2 = jax.jvp(dJ_dt, (t_star,), (jnp.ones_like(t_star),))
+    d2 = lax.stop_gradient(d2)
+    newton = (~res.at_lower) & (~res.at_upper) & (d2 > 0) & jnp.isfinite(d1) & jnp.isfinite(d2)
+    step = jnp.where(newton, d1 / jnp.where(newton, d2, 1.0), 0.0)
+    # keep the Newton step only when it stays inside the final bracket (it then also
+    # refines t* quadratically, which makes the closed loop smooth in the data)
+    step = jnp.where(jnp.abs(lax.stop_gradient(step)) <= (res.upper - res.lower) + 1e-12, step, lax.stop_gradient(step) * 0.0)
+    t_use = t_star - step  # derivative: dt*/dp = -(dJ_t/dp) / J_tt
+    qp, J, lam = _lower_level(prep, lo, hi, t_use, z0, qp_maxiter)
     hard = res.at_lower | degenerate
     lam = jnp.where(hard, prep.sigma1, lam)
     at_upper = res.at_upper & ~degenerate

@@ -155,7 +155,8 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
         x_next = step_sample(model.rhs, x, u, prob.w, theta_plant, prob.Td, prob.n_sub, t0=ts[k], light=light)
         return (x_next, sol), (x_next, u, y, sol)
 
-    # the warm start of sample 0 is a "previous solution" whose shift is u_ref[0:Np]
+    # the warm start of sample 0: a "previous solution" whose shift is u_ref[0:Np-1]
+    # followed by u_ref[Np-2] (the reference itself, up to its last entry)
     warm0 = ctrl.solve_core(x0, U_ref[0], Y_ref[0], None, None)
     warm0 = warm0._replace(u=jnp.concatenate([u_ref[:1], U_ref[0][:-1]]))
     (_, _), (xs, us, ys, info) = lax.scan(body, (x0, warm0), (jnp.arange(steps), noise, U_ref, Y_ref))

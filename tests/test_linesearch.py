@@ -17,11 +17,12 @@ import lrmpc_jax as lj  # noqa: E402
 
 INV_PHI = (np.sqrt(5.0) - 1.0) / 2.0
 
-# (name, jax function of (x, c), numpy twin, bracket, c values)
+# name -> (jax function of (x, c), numpy twin)
 FUNCS = {
     "quadratic": (lambda x, c: (x - c) ** 2, lambda x, c: (x - c) ** 2),
     "abs": (lambda x, c: jnp.abs(x - c), lambda x, c: abs(x - c)),
-    "quartic_tilt": (lambda x, c: (x - c) ** 4 + 0.1 * (x - c) ** 2 + 3.0, lambda x, c: (x - c) ** 4 + 0.1 * (x - c) ** 2 + 3.0),
+    "quartic_tilt": (lambda x, c: (x - c) ** 4 + 0.1 * (x - c) ** 2 + 3.0,
+                     lambda x, c: (x - c) ** 4 + 0.1 * (x - c) ** 2 + 3.0),
     "exp_linear": (lambda x, c: jnp.exp(x) - jnp.exp(c) * x, lambda x, c: np.exp(x) - np.exp(c) * x),  # min at c
     "log_barrier": (lambda x, c: c * x - jnp.log(x), lambda x, c: c * x - np.log(x)),  # min at 1/c (x > 0)
 }

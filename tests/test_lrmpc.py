@@ -419,7 +419,6 @@ def test_constant_setpoint_lrmpc_beats_nmpc(const25):
 # ---------------------------------------------------------------- variants, vmap
 
 
-
 def test_vmap_over_states_equals_loop(ctrl, batch, ball_batch):
     X, U, Y = batch
     for i in range(X.shape[0]):

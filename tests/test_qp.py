@@ -11,6 +11,8 @@
 - KKT residual, status on maxiter=1, gradient through the QP, vmap.
 """
 
+import importlib
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -253,3 +255,20 @@ def test_vmap_over_a_batch_equals_loop():
         one_p = lj.solve_box_qp(Ps[b], qs[b], los[b], his[b])
         np.testing.assert_allclose(np.asarray(plain.z[b]), np.asarray(one_p.z), atol=1e-12)
     assert bool(jnp.all(batched.converged)) and bool(jnp.all(plain.converged))
+
+
+def test_failure_cases_under_jit_report_status():
+    """Inside jit no check runs: a singular P (a linear direction) still gives the exact
+    minimiser, a NaN in the data gives status NONFINITE and a finite z in the box."""
+    core = jax.jit(importlib.import_module("lrmpc_jax.qp").solve_box_qp_core)
+    lo, hi = -jnp.ones(2), jnp.ones(2)
+    # min 1/2 z0^2 + 0.5 z0 + z1 on the box: z = (-0.5, -1)
+    sol = core(jnp.diag(jnp.array([1.0, 0.0])), jnp.array([0.5, 1.0]), lo, hi)
+    np.testing.assert_allclose(np.asarray(sol.z), [-0.5, -1.0], atol=1e-14)
+    assert bool(sol.converged)
+    # P = 0: a linear program on the box, solved at a vertex
+    sol = core(jnp.zeros((2, 2)), jnp.array([1.0, -1.0]), lo, hi)
+    np.testing.assert_allclose(np.asarray(sol.z), [-1.0, 1.0])
+    bad = core(jnp.eye(2), jnp.array([jnp.nan, 0.0]), lo, hi)
+    assert not bool(bad.converged) and int(bad.status) == RESULTS.NONFINITE
+    assert np.all(np.isfinite(np.asarray(bad.z))) and np.all(np.abs(np.asarray(bad.z)) <= 1.0)

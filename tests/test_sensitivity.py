@@ -154,3 +154,14 @@ def test_linearize_under_jit_and_vmap(prob, linearized):
         np.testing.assert_allclose(np.asarray(G_nom[k]), np.asarray(ref[0]), rtol=1e-13)
         np.testing.assert_allclose(np.asarray(G_th[k]), np.asarray(ref[1]), rtol=1e-11, atol=1e-16)
         np.testing.assert_allclose(np.asarray(G_u[k]), np.asarray(ref[2]), rtol=1e-11, atol=1e-16)
+
+
+def test_check_grads_of_predict(prob):
+    """jax.test_util.check_grads (forward and reverse mode against its own finite
+    differences) on the prediction, with theta in relative units (theta = theta_nom * s)."""
+    from jax.test_util import check_grads
+
+    x = jnp.asarray(prob.x0)
+    f = jax.jit(lambda u, s: lj.predict(prob, x, u, theta=prob.theta_nom * s))
+    check_grads(f, (jnp.full(prob.Np, 0.7), jnp.ones(6)), order=1, modes=["fwd", "rev"], eps=1e-4,
+                atol=1e-6, rtol=1e-6)

@@ -60,7 +60,8 @@ class LRMPC(ControllerMixin):
         prob: the :class:`~lrmpc_jax.problem.Problem`.
         uncertainty: "ball" (paper, raw parameter units) or "ellipsoid" (scaled by dtheta_max).
         gamma: ball radius; default ||dtheta_max|| for "ball", 1 for "ellipsoid".
-        iterations: golden-section iterations on log(lambda - lambda_min).
+        iterations: search iterations on log(lambda - lambda_min); default 40 for
+            "golden" (one J evaluation each), 12 for "grid" (8 evaluations each).
         search: "golden" or "grid" (parallel candidates).
         warm_qp: start each box QP from the previous sample's shifted solution.
 
@@ -75,7 +76,7 @@ class LRMPC(ControllerMixin):
     prob: Problem
     uncertainty: str = "ball"
     gamma: Optional[float] = None
-    iterations: int = 40
+    iterations: Optional[int] = None
     search: str = "golden"
     warm_qp: bool = True
 
@@ -86,8 +87,14 @@ class LRMPC(ControllerMixin):
             raise ValueError(f"`search` must be 'golden' or 'grid', got {self.search!r}")
         if self.gamma is not None and not (math.isfinite(self.gamma) and self.gamma >= 0):
             raise ValueError(f"`gamma` must be a finite number >= 0, got {self.gamma!r}")
-        if not isinstance(self.iterations, int) or self.iterations < 1:
+        if self.iterations is not None and (not isinstance(self.iterations, int) or self.iterations < 1):
             raise ValueError(f"`iterations` must be an integer >= 1, got {self.iterations!r}")
+
+    @property
+    def n_iterations(self) -> int:
+        if self.iterations is not None:
+            return self.iterations
+        return 40 if self.search == "golden" else 12
 
     def robust_data(self, G_theta):
         """(C, gamma) of the uncertainty set."""
@@ -108,7 +115,7 @@ class LRMPC(ControllerMixin):
         hi = prob.u_max - u_ref
         z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max) - u_ref if self.warm_qp else None
         r = rrls_core(G_u, y_ref - G_nom, C, prob.V, prob.W, gamma, lo, hi, z0,
-                      iterations=self.iterations, search=self.search)
+                      iterations=self.n_iterations, search=self.search)
         ok = jnp.all(jnp.isfinite(r.z)) & jnp.isfinite(r.value)
         u = fallback(ok, jnp.clip(u_ref + r.z, prob.u_min, prob.u_max), u_ref, prob.u_min, prob.u_max)
         status = jnp.where(ok, r.status, RES.NONFINITE).astype(jnp.int32)

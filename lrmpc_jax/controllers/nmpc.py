@@ -23,6 +23,7 @@ from ..integrate import predict
 from ..problem import Problem
 from ..qp import solve_box_qp_core
 from ..sensitivity import chain_sensitivities, sample_jacobians
+from ..implicit import implicit_box_argmin
 from .base import ControllerMixin, fallback, warm_u
 
 
@@ -129,9 +130,20 @@ class NMPC(ControllerMixin):
     tol: float = 1e-10
 
     def solve_core(self, x, u_ref, y_ref, w=None, warm=None, theta=None):
-        prob = self.prob
+        theta = self.prob.theta_nom if theta is None else theta
+        params = (self.prob, x, u_ref, y_ref, w, theta)
+        # The Gauss-Newton loop runs on stop-gradient copies; gradients of u with
+        # respect to (V, W, x, references, theta) come from the implicit function
+        # theorem at the solution (lrmpc_jax.implicit), so the closed loop is
+        # differentiable end to end.
+        sol = self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
+        lo = jnp.full(self.prob.Np, self.prob.u_min)
+        hi = jnp.full(self.prob.Np, self.prob.u_max)
+        u = implicit_box_argmin(_implicit_cost, jax.lax.stop_gradient(sol.u), params, lo, hi)
+        return sol._replace(u=jnp.where(sol.fallback, sol.u, u))
+
+    def _solve_nograd(self, prob, x, u_ref, y_ref, w, theta, *, warm):
         V, W = prob.V, prob.W
-        theta = prob.theta_nom if theta is None else theta
 
         def cost_and_model(u, need_model):
             if not need_model:
@@ -154,6 +166,11 @@ class NMPC(ControllerMixin):
                            jnp.where(s.ls_failed, RES.LINESEARCH_FAILED,
                                      jnp.where(s.done, RES.SUCCESSFUL, RES.MAX_STEPS_REACHED))).astype(jnp.int32)
         return NMPCSolution(u, ok & s.done & ~s.ls_failed, s.cost, s.it, s.qp_it, s.kkt, status, ~ok)
+
+
+def _implicit_cost(u, params):
+    prob, x, u_ref, y_ref, w, theta = params
+    return tracking_cost(prob, x, u, u_ref, y_ref, w, theta)
 
 
 jax.tree_util.register_dataclass(NMPC, data_fields=["prob"], meta_fields=["maxiter", "tol"])
