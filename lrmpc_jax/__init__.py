@@ -40,3 +40,5 @@ from .montecarlo import (  # noqa: E402
     monte_carlo as monte_carlo,
     summarize as summarize,
 )
+from .tuning import TuneResult as TuneResult, closed_loop_objective as closed_loop_objective, tune as tune  # noqa: E402
+from .controllers.rnmpc import RNMPC as RNMPC, RNMPCSolution as RNMPCSolution  # noqa: E402

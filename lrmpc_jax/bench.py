@@ -295,20 +295,25 @@ def _solve_stats(sols):
 
 
 def _time_states(ctrl_j, ctrl_s, states, X, U, Y, warms_j, warms_s, reps, scipy_states):
-    """Per-state JAX medians (ms) over ``states``; scipy single calls (ms) over ``scipy_states``."""
+    """Per-state JAX medians (ms) over ``states``; scipy single calls (ms) over ``scipy_states``.
+
+    The two are interleaved state by state (JAX then scipy on the same state), so
+    that on a loaded, shared machine both sides of a ratio see the same load.
+    """
     jmed, jraw, jsols, smed, ssols, du = {}, [], {}, {}, [], []
+    scipy_states = set(scipy_states)
     for k in states:
         args = (jnp.asarray(X[k]), jnp.asarray(U[k]), jnp.asarray(Y[k]))
         t = timeit(ctrl_j.solve, *args, warm=warms_j(k), repeats=reps, warmup=1)
         jmed[k] = 1e3 * statistics.median(t)
         jraw.extend(1e3 * v for v in t)
         jsols[k] = ctrl_j.solve(*args, warm=warms_j(k))
-    for k in scipy_states:
-        t0 = time.perf_counter()
-        s = ctrl_s.solve(X[k], U[k], Y[k], warm=warms_s(k))
-        smed[k] = 1e3 * (time.perf_counter() - t0)
-        ssols.append(s)
-        du.append(float(np.max(np.abs(np.asarray(s.u) - np.asarray(jsols[k].u)))))
+        if k in scipy_states:
+            t0 = time.perf_counter()
+            s = ctrl_s.solve(X[k], U[k], Y[k], warm=warms_s(k))
+            smed[k] = 1e3 * (time.perf_counter() - t0)
+            ssols.append(s)
+            du.append(float(np.max(np.abs(np.asarray(s.u) - np.asarray(jsols[k].u)))))
     return jmed, jraw, jsols, smed, ssols, du
 
 
@@ -515,11 +520,13 @@ def _restricted_scipy_lrmpc(prob, k):
 
 def _scaling_point(ctx, em, label, value, cj, cs, X, U, Y, j_states, s_states, reps, **extra):
     a0 = (jnp.asarray(X[j_states[0]]), jnp.asarray(U[j_states[0]]), jnp.asarray(Y[j_states[0]]))
-    comp, _ = time_call(cj.solve, *a0)
+    first, _ = time_call(cj.solve, *a0)
     none = lambda k: None  # noqa: E731
     jmed, jraw, jsols, smed, ssols, du = _time_states(cj, cs, j_states, X, U, Y, none, none, reps, s_states)
+    comp = max(first - 1e-3 * jmed[j_states[0]], 0.0)
     rj = em.emit(label, list(jmed.values()), controller="LRMPC", implementation="jax", unit="ms", n_states=len(j_states),
-                 repeats_per_state=reps, compile_s=comp, hard_case_fraction=float(np.mean(
+                 repeats_per_state=reps, compile_s=comp, compile_note="first call minus a timed call; ~0 when "
+                 "the same shapes were compiled earlier in this run", hard_case_fraction=float(np.mean(
                      [bool(np.asarray(s.hard_case)) for s in jsols.values()])),
                  **_solve_stats(list(jsols.values())), **extra)
     rs = em.emit(label, list(smed.values()), controller="LRMPC", implementation="scipy", unit="ms",
@@ -682,8 +689,12 @@ def run_suite(quick: bool = False, only=None, jsonl: Optional[str] = None, progr
     total = sum(len(ctrls) if b in per_ctrl else (fixed[b] if "LRMPC" in ctrls else 0) for b in benches)
     pbar = tqdm(total=total, file=sys.stderr, disable=not progress, unit="task", dynamic_ncols=True)
     t0 = time.perf_counter()
+    try:
+        cache_dir = jax.config.jax_compilation_cache_dir
+    except AttributeError:  # pragma: no cover
+        cache_dir = None
     em.emit("suite_start", [0.0], controller="-", implementation="-", unit="s", quick=quick, benches=benches,
-            controllers=ctrls)
+            controllers=ctrls, persistent_compilation_cache=cache_dir or None)
     try:
         for b in benches:
             if b == "scaling_mc":
@@ -726,6 +737,10 @@ def markdown(records: List[Dict[str, Any]]) -> str:
         out.append(f"Load average (1/5/15 min) at start {start['loadavg']}"
                    + (f", at end {end['loadavg']}; suite wall time {end['median']:.0f} s" if end else "")
                    + (" (`--quick`)." if start.get("quick") else "."))
+    if start and start.get("persistent_compilation_cache"):
+        out.append(f"JAX's persistent compilation cache was on ({start['persistent_compilation_cache']}): compile "
+                   "times may be cache loads (`LRMPC_NO_CACHE=1 lrmpc bench` measures real compiles; the "
+                   "Monte-Carlo scaling subprocesses always compile).")
     out.append("All times after compilation (compile time in its own column); JAX: median of repeated calls per "
                "state; ratios: scipy / JAX of the medians measured in the same run on the same inputs.")
     out.append("")

@@ -129,6 +129,26 @@ def _cmd_montecarlo(args):
     print(f"wrote montecarlo.md/.json/.png and montecarlo_runs.csv to {args.out}")
 
 
+def _cmd_bench(args):
+    import os
+
+    from .bench import markdown, parse_only, run_suite
+
+    try:
+        parse_only(args.only)
+    except ValueError as e:
+        raise SystemExit(f"lrmpc bench: {e}")
+    os.makedirs(args.out, exist_ok=True)
+    jsonl = os.path.join(args.out, "bench.jsonl")
+    md = os.path.join(args.out, "bench.md")
+    recs = run_suite(quick=args.quick, only=args.only, jsonl=jsonl, progress=not args.no_progress, seed=args.seed)
+    text = markdown(recs)
+    with open(md, "w") as f:
+        f.write(text + "\n")
+    print(text)
+    print(f"wrote {md} and {jsonl}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lrmpc", description="lrmpc_jax: linearized min-max robust MPC in JAX")
     sub = p.add_subparsers(dest="cmd")
@@ -142,6 +162,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_reproduce)
+    b = sub.add_parser("bench", help="benchmark suite: JAX against the scipy baseline (bench.md + bench.jsonl)")
+    b.add_argument("--out", default="results", help="output folder for bench.md and bench.jsonl (default ./results)")
+    b.add_argument("--quick", action="store_true", help="fewer repeats, states, runs and sizes (a few minutes)")
+    b.add_argument("--only", action="append", default=None,
+                   help="comma-separated benchmarks (per_sample, closed_loop, monte_carlo, scaling_np, "
+                        "scaling_ntheta, scaling_mc) and/or controllers (NMPC, RNMPC, LRMPC)")
+    b.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.set_defaults(func=_cmd_bench)
     m = sub.add_parser("montecarlo", help="Monte-Carlo closed loops (one vmapped call per controller)")
     m.add_argument("--controllers", default="nmpc,lrmpc", help=f"comma list from {', '.join(_CTRL_CHOICES)}")
     m.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")

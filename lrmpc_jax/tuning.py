@@ -1,0 +1,232 @@
+"""Gradient-based tuning of the MPC weights V, W through the closed loop (optax).
+
+The closed-loop tracking cost of a batch of Monte-Carlo runs (drawn plants and
+noise keys, fixed per call so the objective is deterministic)::
+
+    L(V, W) = mean_runs mean_k [ (y_{k+1} - y_ref,k)^2 + rho (u_k - u_ref,k)^2 ]
+
+is differentiated end to end: through RK4 and the jacfwd sensitivities, through
+the box QPs (implicit differentiation on the final active set, see
+:mod:`lrmpc_jax.qp`), through lambda* of the LRMPC (implicit function theorem on
+dJ/dlambda = 0, or the constant lambda_min in the hard case, see
+:mod:`lrmpc_jax.rrls`) and through the NMPC optimum (implicit function theorem,
+:mod:`lrmpc_jax.implicit`). RNMPC is not differentiable (its min-max solution is
+non-smooth in the data) and is rejected.
+
+Weights are parameterised positive: ``"log-diag"`` (V = diag(exp a), W = diag(exp b))
+or ``"cholesky"`` (V = L L^T with L lower triangular, positive log-diagonal).
+Only the ratio of V to W matters to the controller, so one weight direction is
+flat; Adam copes with that.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .montecarlo import draw_parameters, noise_keys
+from .references import case1_references
+from .simulate import simulate_core
+
+
+class TuneResult(NamedTuple):
+    """Attributes:
+        ctrl: the controller with the tuned weights.
+        V, W: [Np, Np] tuned weights.
+        params: the final unconstrained parameters.
+        history: dict of lists (iteration, loss, grad_norm, skipped, V_diag, W_diag).
+        train_before, train_after, test_before, test_after: closed-loop objective values.
+    """
+
+    ctrl: Any
+    V: Any
+    W: Any
+    params: Any
+    history: dict
+    train_before: float
+    train_after: float
+    test_before: float
+    test_after: float
+
+
+def weights_from_params(params, Np: int, parametrization: str = "log-diag"):
+    """(V, W) from unconstrained parameters (see the module docstring)."""
+    if parametrization == "log-diag":
+        return jnp.diag(jnp.exp(params["V"])), jnp.diag(jnp.exp(params["W"]))
+    if parametrization == "cholesky":
+        def spd(p):
+            L = jnp.tril(p, -1) + jnp.diag(jnp.exp(jnp.diag(p)))
+            return L @ L.T
+        return spd(params["V"]), spd(params["W"])
+    raise ValueError(f"`parametrization` must be 'log-diag' or 'cholesky', got {parametrization!r}")
+
+
+def params_from_weights(V, W, parametrization: str = "log-diag"):
+    """Inverse of :func:`weights_from_params` (V, W SPD)."""
+    V = np.asarray(V, np.float64)
+    W = np.asarray(W, np.float64)
+    if parametrization == "log-diag":
+        return {"V": jnp.log(jnp.asarray(np.diag(V))), "W": jnp.log(jnp.asarray(np.diag(W)))}
+    if parametrization == "cholesky":
+        def par(M):
+            L = np.linalg.cholesky(M)
+            return jnp.asarray(np.tril(L, -1) + np.diag(np.log(np.diag(L))))
+        return {"V": par(V), "W": par(W)}
+    raise ValueError(f"`parametrization` must be 'log-diag' or 'cholesky', got {parametrization!r}")
+
+
+def with_weights(ctrl, V, W):
+    """A copy of ``ctrl`` whose problem has the weights V, W (traceable)."""
+    return dataclasses.replace(ctrl, prob=dataclasses.replace(ctrl.prob, V=V, W=W))
+
+
+def closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_ref, y_ref, *, steps: int, rho=0.0, noise_std=0.1,
+                          light=None):
+    """Mean over runs of the closed-loop tracking cost (differentiable in V, W)."""
+    c = with_weights(ctrl, V, W)
+
+    def one(theta, k):
+        tr = simulate_core(c, x0, u_ref, y_ref, theta, k, noise_std, steps=steps, light=light)
+        return jnp.mean(tr.error ** 2) + rho * jnp.mean((tr.u - tr.u_ref) ** 2)
+
+    return jnp.mean(jax.vmap(one)(thetas, keys))
+
+
+def _check_differentiable(ctrl):
+    if type(ctrl).__name__ == "RNMPC":
+        raise ValueError("RNMPC is not differentiable (min-max solutions are non-smooth); tune NMPC or LRMPC")
+
+
+def make_objective(ctrl, key, *, n_runs=8, steps=144, spread=0.3, rho=0.0, noise_std=0.1, parametrization="log-diag",
+                   references=None, light=None):
+    """A jitted ``loss(params)`` and ``value_and_grad(params)`` on fixed draws from ``key``."""
+    _check_differentiable(ctrl)
+    prob = ctrl.prob
+    thetas = draw_parameters(prob, key, n_runs, spread)
+    keys = noise_keys(key, n_runs)
+    ref = case1_references(prob, steps) if references is None else references
+    u_ref, y_ref = jnp.asarray(ref[0]), jnp.asarray(ref[1])
+
+    def loss(params):
+        V, W = weights_from_params(params, prob.Np, parametrization)
+        return closed_loop_objective(ctrl, V, W, thetas, keys, prob.x0, u_ref, y_ref, steps=steps, rho=rho,
+                                     noise_std=noise_std, light=light)
+
+    return jax.jit(loss), jax.jit(jax.value_and_grad(loss))
+
+
+def tune(ctrl, key, *, n_train: int = 8, n_test: int = 32, steps: int = 144, iterations: int = 30,
+         learning_rate: float = 0.05, rho: float = 0.0, spread: float = 0.3, noise_std: float = 0.1,
+         parametrization: str = "log-diag", optimizer: Optional[optax.GradientTransformation] = None,
+         progress: bool = True, out: Optional[str] = None) -> TuneResult:
+    """Tune V, W of an NMPC or LRMPC by gradient descent through the closed loop.
+
+    Train and held-out Monte-Carlo draws come from independent keys derived from
+    ``key``. Each iteration takes one optax step (Adam by default) on the
+    training objective; a non-finite gradient is reported in the history and not
+    applied. With ``out``, the history (CSV + JSON) and a plot of the loss curve
+    are written there.
+
+    Returns:
+        :class:`TuneResult`.
+    """
+    _check_differentiable(ctrl)
+    for name, v in (("n_train", n_train), ("n_test", n_test), ("steps", steps), ("iterations", iterations)):
+        if not isinstance(v, (int, np.integer)) or v < (0 if name == "iterations" else 1):
+            raise ValueError(f"`{name}` must be a positive integer, got {v!r}")
+    from tqdm.auto import tqdm
+
+    k_train, k_test = jax.random.split(key)
+    loss_tr, vg_tr = make_objective(ctrl, k_train, n_runs=n_train, steps=steps, spread=spread, rho=rho,
+                                    noise_std=noise_std, parametrization=parametrization)
+    loss_te, _ = make_objective(ctrl, k_test, n_runs=n_test, steps=steps, spread=spread, rho=rho,
+                                noise_std=noise_std, parametrization=parametrization)
+    params = params_from_weights(ctrl.prob.V, ctrl.prob.W, parametrization)
+    opt = optax.adam(learning_rate) if optimizer is None else optimizer
+    state = opt.init(params)
+    hist = {"iteration": [], "loss": [], "grad_norm": [], "skipped": [], "V_diag": [], "W_diag": []}
+    test_before = float(loss_te(params))
+    train_before = None
+    bar = tqdm(range(iterations), desc="tune", disable=not progress)
+    for it in bar:
+        val, g = vg_tr(params)
+        gn = float(optax.global_norm(g))
+        finite = bool(np.isfinite(float(val)) and np.isfinite(gn))
+        if train_before is None:
+            train_before = float(val)
+        V, W = weights_from_params(params, ctrl.prob.Np, parametrization)
+        hist["iteration"].append(it)
+        hist["loss"].append(float(val))
+        hist["grad_norm"].append(gn)
+        hist["skipped"].append(not finite)
+        hist["V_diag"].append(np.diag(np.asarray(V)).tolist())
+        hist["W_diag"].append(np.diag(np.asarray(W)).tolist())
+        if finite:
+            updates, state = opt.update(g, state, params)
+            params = optax.apply_updates(params, updates)
+        bar.set_postfix(loss=f"{float(val):.4g}", skipped=sum(hist["skipped"]))
+    train_after = float(loss_tr(params))
+    if train_before is None:
+        train_before = train_after
+    test_after = float(loss_te(params))
+    V, W = weights_from_params(params, ctrl.prob.Np, parametrization)
+    tuned = with_weights(ctrl, V, W)
+    res = TuneResult(tuned, V, W, params, hist, train_before, train_after, test_before, test_after)
+    if out is not None:
+        write_tuning_outputs(res, ctrl, out, steps=steps)
+    return res
+
+
+def write_tuning_outputs(res: TuneResult, ctrl_before, out: str, *, steps: int = 144):
+    """History CSV/JSON, loss-curve plot and a before/after tracking plot (theta_real, case-1)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .problem import theta_real
+
+    os.makedirs(out, exist_ok=True)
+    h = res.history
+    with open(os.path.join(out, "tune_history.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        Np = len(h["V_diag"][0]) if h["V_diag"] else 0
+        w.writerow(["iteration", "loss", "grad_norm", "skipped"] + [f"V{i}" for i in range(Np)] + [f"W{i}" for i in range(Np)])
+        for i in range(len(h["iteration"])):
+            w.writerow([h["iteration"][i], h["loss"][i], h["grad_norm"][i], h["skipped"][i], *h["V_diag"][i], *h["W_diag"][i]])
+    summary = {"train_before": res.train_before, "train_after": res.train_after, "test_before": res.test_before,
+               "test_after": res.test_after, "V": np.asarray(res.V).tolist(), "W": np.asarray(res.W).tolist(),
+               "iterations": len(h["iteration"]), "skipped_nonfinite": int(sum(h["skipped"]))}
+    with open(os.path.join(out, "tune_summary.json"), "w") as f:
+        json.dump(summary | {"history": h}, f, indent=2)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(h["iteration"], h["loss"], marker=".")
+    ax.axhline(res.test_before, color="gray", ls=":", label="held-out before")
+    ax.axhline(res.test_after, color="k", ls="--", label="held-out after")
+    ax.set(xlabel="iteration", ylabel="closed-loop cost", title="tuning V, W by gradient")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "tune_loss.png"), dpi=120)
+    plt.close(fig)
+    prob = ctrl_before.prob
+    ref = case1_references(prob, steps)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, c in (("before", ctrl_before), ("after", res.ctrl)):
+        tr = simulate_core(c, prob.x0, ref.u_ref, ref.y_ref, theta_real(prob), jax.random.PRNGKey(0),
+                           jnp.asarray(0.1), steps=steps)
+        ax.plot(np.asarray(tr.t[1:]), np.asarray(tr.x[1:, 0]), label=f"X {label}")
+    ax.plot(np.asarray(ref.t[:steps]) + prob.Ts, np.asarray(ref.y_ref[:steps]), "k--", label="X_ref")
+    ax.set(xlabel="t [d]", ylabel="X", title="tracking before/after tuning (θ_real plant)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "tune_tracking.png"), dpi=120)
+    plt.close(fig)
+    return summary
