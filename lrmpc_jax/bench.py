@@ -294,7 +294,7 @@ def _solve_stats(sols):
     return {"converged_fraction": float(np.mean(conv)), "iterations_mean": float(np.nanmean(it)) if it else None}
 
 
-def _time_states(ctrl_j, ctrl_s, states, X, U, Y, warms_j, warms_s, reps, scipy_states):
+def _time_states(ctrl_j, ctrl_s, states, X, U, Y, warms_j, warms_s, reps, scipy_states, core=None, cmed=None):
     """Per-state JAX medians (ms) over ``states``; scipy single calls (ms) over ``scipy_states``.
 
     The two are interleaved state by state (JAX then scipy on the same state), so
@@ -308,6 +308,8 @@ def _time_states(ctrl_j, ctrl_s, states, X, U, Y, warms_j, warms_s, reps, scipy_
         jmed[k] = 1e3 * statistics.median(t)
         jraw.extend(1e3 * v for v in t)
         jsols[k] = ctrl_j.solve(*args, warm=warms_j(k))
+        if core is not None:
+            cmed[k] = 1e3 * statistics.median(timeit(core, *args, warms_j(k), repeats=reps, warmup=1))
         if k in scipy_states:
             t0 = time.perf_counter()
             s = ctrl_s.solve(X[k], U[k], Y[k], warm=warms_s(k))
@@ -343,13 +345,12 @@ def bench_per_sample(ctx: Context, em: Emitter, controllers, pbar=None):
         a0 = (jnp.asarray(X[0]), jnp.asarray(U[0]), jnp.asarray(Y[0]))
         c1, _ = time_call(cj.solve, *a0)
         c2, _ = time_call(cj.solve, *a0, warm=warm_j(1))
-        # the jitted core alone (no public input checks), for reference
+        # the jitted core alone (no public input checks), for reference, interleaved with the rest
         core = jax.jit(lambda x, u, y, w: cj.solve_core(x, u, y, None, w))
-        block(core(*a0, warm_j(1)))
-        core_med = [1e3 * statistics.median(timeit(core, jnp.asarray(X[k]), jnp.asarray(U[k]), jnp.asarray(Y[k]),
-                                                   warm_j(max(k, 1)), repeats=reps))
-                    for k in j_states[:: max(1, len(j_states) // 24)]]
-        jmed, jraw, jsols, smed, ssols, du = _time_states(cj, cs, j_states, X, U, Y, warm_j, warm_s, reps, s_states)
+        cmed = {}
+        jmed, jraw, jsols, smed, ssols, du = _time_states(cj, cs, j_states, X, U, Y, warm_j, warm_s, reps, s_states,
+                                                          core=core, cmed=cmed)
+        core_med = list(cmed.values())
         pmin, pmean, pmax = PAPER_TABLE3[name]
         rj = em.emit("per_sample", list(jmed.values()), controller=name, implementation="jax", unit="ms",
                      n_states=len(j_states), repeats_per_state=reps, compile_s=c1 + c2,
@@ -368,7 +369,9 @@ def bench_per_sample(ctx: Context, em: Emitter, controllers, pbar=None):
         em.ratio("speedup_per_sample", name, rs, {**rj, **rjp}, target=TARGETS[("per_sample", name)],
                  paired_states=len(s_states), per_state_ratio_median=statistics.median(per_state),
                  per_state_ratio_min=min(per_state),
-                 ratio_core=rs["median"] / statistics.median(core_med))
+                 ratio_core=rs["median"] / statistics.median([cmed[k] for k in s_states]),
+                 ratio_core_note="scipy median / median of the jitted solve_core (no public-API checks) on the "
+                                 "same states")
         _tick(pbar)
 
 
@@ -747,12 +750,13 @@ def markdown(records: List[Dict[str, Any]]) -> str:
     rows = by("per_sample")
     if rows:
         out += ["## Per-sample solve time (paper Table III layout, ms)", "",
-                "| controller | implementation | min | mean | max | median | states | compile [s] | "
-                "converged | paper MATLAB min / mean / max |", "|---|---|---|---|---|---|---|---|---|---|"]
+                "| controller | implementation | min | mean | max | median | jitted core median | states | "
+                "compile [s] | converged | paper MATLAB min / mean / max |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             p = r.get("paper_matlab_ms", {})
             out.append(f"| {r['controller']} | {r['implementation']} | {_g(r['min'])} | {_g(r['mean'])} | "
-                       f"{_g(r['max'])} | {_g(r['median'])} | {r['n_states']} | {_g(r.get('compile_s'))} | "
+                       f"{_g(r['max'])} | {_g(r['median'])} | {_g(r.get('core_median'))} | {r['n_states']} | "
+                       f"{_g(r.get('compile_s'))} | "
                        f"{_g(r.get('converged_fraction'))} | "
                        f"{_g(p.get('min'))} / {_g(p.get('mean'))} / {_g(p.get('max'))} |")
         out.append("")
@@ -810,8 +814,8 @@ def markdown(records: List[Dict[str, Any]]) -> str:
     rows = [r for r in records if r["implementation"] == "scipy/jax"]
     if rows:
         out += ["## Speed-ups (scipy / JAX)", "",
-                "| measurement | controller | ratio of medians | ratio of means | target | met |",
-                "|---|---|---|---|---|---|"]
+                "| measurement | controller | ratio of medians | ratio of means | target | met | note |",
+                "|---|---|---|---|---|---|---|"]
         for r in rows:
             what = r["name"].replace("speedup_", "")
             if "Np" in r:
@@ -820,8 +824,17 @@ def markdown(records: List[Dict[str, Any]]) -> str:
                 what += f" k={r['n_uncertain']}"
             tgt = r.get("target")
             met = "" if tgt is None else ("yes" if r["meets_target"] else "**no**")
+            note = ""
+            if "ratio_core" in r:
+                note = f"against the jitted core: {_g(r['ratio_core'])}"
+            elif r["name"] == "speedup_monte_carlo":
+                note = "scipy extrapolated per run"
+            elif r["name"] == "speedup_closed_loop" and r.get("of"):
+                s_rec = find("closed_loop", r["controller"], "scipy")
+                if s_rec and s_rec.get("extrapolated_from"):
+                    note = "scipy extrapolated from part of the loop"
             out.append(f"| {what} | {r['controller']} | {_g(r['ratio_of_medians'])} | {_g(r['ratio_of_means'])} | "
-                       f"{'>= ' + _g(tgt) if tgt else ''} | {met} |")
+                       f"{'>= ' + _g(tgt) if tgt else ''} | {met} | {note} |")
         out.append("")
     return "\n".join(out)
 

@@ -149,6 +149,27 @@ def _cmd_bench(args):
     print(f"wrote {md} and {jsonl}")
 
 
+def _cmd_tune(args):
+    import json
+
+    import jax
+
+    import lrmpc_jax as lj
+
+    prob = lj.paper_problem()
+    ctrl = make_controller(args.controller, prob)
+    res = lj.tune(ctrl, jax.random.PRNGKey(args.seed), n_train=args.train, n_test=args.test, steps=args.steps,
+                  iterations=args.iterations, learning_rate=args.lr, rho=args.rho,
+                  parametrization=args.parametrization, out=args.out)
+    import numpy as np
+
+    print(json.dumps({"train_before": res.train_before, "train_after": res.train_after,
+                      "test_before": res.test_before, "test_after": res.test_after,
+                      "V_diag": np.diag(np.asarray(res.V)).round(4).tolist(),
+                      "W_diag": np.diag(np.asarray(res.W)).round(4).tolist()}, indent=1))
+    print(f"wrote tune_history.csv, tune_summary.json, tune_loss.png, tune_tracking.png to {args.out}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lrmpc", description="lrmpc_jax: linearized min-max robust MPC in JAX")
     sub = p.add_subparsers(dest="cmd")
@@ -182,6 +203,18 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--chunk-size", type=int, default=None, help="runs per jitted call (bounds memory)")
     m.add_argument("--out", default="results/montecarlo", help="output folder")
     m.set_defaults(func=_cmd_montecarlo)
+    t = sub.add_parser("tune", help="tune the V/W weights by gradient through the closed loop (optax Adam)")
+    t.add_argument("--controller", default="lrmpc", choices=("nmpc", "lrmpc", "lrmpc-ellipsoid"))
+    t.add_argument("--iterations", type=int, default=30, help="optimiser steps (default 30)")
+    t.add_argument("--train", type=int, default=8, help="training Monte-Carlo runs (default 8)")
+    t.add_argument("--test", type=int, default=32, help="held-out Monte-Carlo runs (default 32)")
+    t.add_argument("--steps", type=int, default=144, help="samples per run (default 144)")
+    t.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (default 0.05)")
+    t.add_argument("--rho", type=float, default=0.0, help="weight of (D - D_ref)^2 in the objective (default 0)")
+    t.add_argument("--parametrization", default="log-diag", choices=("log-diag", "cholesky"))
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", default="results/tune", help="output folder")
+    t.set_defaults(func=_cmd_tune)
     return p
 
 

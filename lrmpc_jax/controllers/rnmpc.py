@@ -364,7 +364,8 @@ class RNMPC(ControllerMixin):
             Hs = 2.0 * (V + jnp.einsum("kij,il,klm->kjm", J, W, J))
             # rounding level of the costs: the outputs carry ~1e-14 relative error
             # after Np * n_sub RK4 steps, which enters Pi through 2 r'W dY
-            noise = 1e-13 * (1.0 + jnp.max(jnp.abs(f)) + jnp.sqrt(jnp.max(jnp.abs(f)) * jnp.trace(W)) * jnp.max(jnp.abs(Y)))
+            fmax = jnp.max(jnp.abs(f))
+            noise = 1e-13 * (1.0 + fmax + jnp.sqrt(fmax * jnp.trace(W)) * jnp.max(jnp.abs(Y)))
             return f, g, Hs, noise
 
         class S(NamedTuple):
@@ -403,7 +404,8 @@ class RNMPC(ControllerMixin):
 
             def ls_cond(a):
                 alpha, _, c = a
-                return (jnp.max(c) > s.F - 1e-4 * alpha * dec + 1e-15 * jnp.abs(s.F)) & (alpha > 2.0 ** -self.ls_maxiter)
+                armijo = jnp.max(c) <= s.F - 1e-4 * alpha * dec + 1e-15 * jnp.abs(s.F)
+                return (~armijo) & (alpha > 2.0 ** -self.ls_maxiter)
 
             def ls_body(a):
                 alpha = 0.5 * a[0]

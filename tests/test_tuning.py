@@ -1,0 +1,110 @@
+"""Differentiable closed loop and lj.tune: gradients against finite differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lrmpc_jax as lj
+from lrmpc_jax.qp import solve_box_qp
+from lrmpc_jax.tuning import make_objective, params_from_weights, weights_from_params
+
+STEPS, RUNS = 24, 8
+
+
+@pytest.fixture(scope="module")
+def prob():
+    return lj.paper_problem()
+
+
+def _params(prob):
+    # a point away from V = W = I so every weight matters differently
+    p = params_from_weights(prob.V, prob.W)
+    return {"V": p["V"] + 0.2 * jnp.arange(5) - 0.3, "W": p["W"] - 0.1 * jnp.arange(5)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["NMPC", "LRMPC"])
+def test_closed_loop_gradient_matches_central_differences(prob, kind):
+    ctrl = lj.NMPC(prob) if kind == "NMPC" else lj.LRMPC(prob)
+    loss, vg = make_objective(ctrl, jax.random.PRNGKey(7), n_runs=RUNS, steps=STEPS, rho=0.1)
+    p = _params(prob)
+    val, g = vg(p)
+    assert np.isfinite(float(val))
+    flat, unravel = jax.flatten_util.ravel_pytree(p)
+    gflat = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
+    h = 1e-5
+    fd = np.array([(float(loss(unravel(flat.at[i].add(h)))) - float(loss(unravel(flat.at[i].add(-h))))) / (2 * h)
+                   for i in range(flat.size)])
+    scale = np.abs(fd).max()
+    assert scale > 0
+    np.testing.assert_allclose(gflat, fd, rtol=1e-4, atol=1e-4 * scale)
+
+
+def test_objective_is_deterministic_for_fixed_keys(prob):
+    loss, _ = make_objective(lj.LRMPC(prob), jax.random.PRNGKey(1), n_runs=2, steps=6)
+    p = params_from_weights(prob.V, prob.W)
+    assert float(loss(p)) == float(loss(p))
+    loss2, _ = make_objective(lj.LRMPC(prob), jax.random.PRNGKey(1), n_runs=2, steps=6)
+    assert float(loss2(p)) == float(loss(p))
+
+
+def test_parametrizations_roundtrip(prob):
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(5, 5))
+    V = A @ A.T + np.eye(5)
+    W = np.diag(rng.uniform(0.5, 2, 5))
+    for par in ("log-diag", "cholesky"):
+        Vi = V if par == "cholesky" else np.diag(np.diag(V))
+        Vb, Wb = weights_from_params(params_from_weights(Vi, W, par), 5, par)
+        np.testing.assert_allclose(Vb, Vi, rtol=1e-12)
+        np.testing.assert_allclose(Wb, W, rtol=1e-12)
+    with pytest.raises(ValueError, match="parametrization"):
+        weights_from_params({"V": jnp.zeros(5), "W": jnp.zeros(5)}, 5, "bogus")
+
+
+def test_qp_implicit_gradient_matches_unrolled_projected_gradient():
+    """Our active-set QP (implicit on the final active set) vs jaxopt's ProjectedGradient unrolled."""
+    from jaxopt import ProjectedGradient
+    from jaxopt.projection import projection_box
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(4, 4))
+    P = jnp.asarray(A @ A.T + 2 * np.eye(4))
+    lo, hi = -0.5 * jnp.ones(4), 0.5 * jnp.ones(4)
+    q0 = jnp.asarray(rng.normal(size=4) * 6)
+    c = jnp.asarray(rng.normal(size=4))
+
+    def ours(q):
+        return c @ solve_box_qp(P, q, lo, hi).z
+
+    def unrolled(q):
+        pg = ProjectedGradient(fun=lambda z, q: 0.5 * z @ P @ z + q @ z, projection=projection_box,
+                               maxiter=3000, tol=1e-14, implicit_diff=False, stepsize=1.0 / float(jnp.linalg.eigvalsh(P).max()))
+        return c @ pg.run(jnp.zeros(4), hyperparams_proj=(lo, hi), q=q).params
+
+    z_ours = solve_box_qp(P, q0, lo, hi).z
+    assert bool(jnp.any(jnp.isclose(jnp.abs(z_ours), 0.5)))  # some bound active
+    np.testing.assert_allclose(jax.grad(ours)(q0), jax.grad(unrolled)(q0), rtol=1e-6, atol=1e-8)
+
+
+def test_tune_reduces_training_cost_and_reports_nonfinite(prob, tmp_path):
+    res = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=2, n_test=2, steps=6, iterations=3,
+                  learning_rate=0.3, progress=False, out=str(tmp_path))
+    assert len(res.history["loss"]) == 3 and not any(res.history["skipped"])
+    assert res.train_after < res.train_before
+    assert (tmp_path / "tune_history.csv").exists() and (tmp_path / "tune_loss.png").exists()
+    np.testing.assert_array_less(0, np.linalg.eigvalsh(np.asarray(res.V)))
+    # a NaN objective (rho = nan) is detected: every step skipped, weights unchanged
+    bad = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=2, n_test=2, steps=6, iterations=2,
+                  rho=float("nan"), progress=False)
+    assert all(bad.history["skipped"])
+    np.testing.assert_allclose(bad.V, prob.V)
+
+
+def test_tune_rejects_rnmpc_and_bad_options(prob):
+    if hasattr(lj, "RNMPC"):
+        with pytest.raises(ValueError, match="RNMPC"):
+            lj.tune(lj.RNMPC(prob), jax.random.PRNGKey(0), iterations=1)
+    with pytest.raises(ValueError, match="n_train"):
+        lj.tune(lj.NMPC(prob), jax.random.PRNGKey(0), n_train=0)
