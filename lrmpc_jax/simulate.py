@@ -157,7 +157,9 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
 
     # the warm start of sample 0: a "previous solution" whose shift is u_ref[0:Np-1]
     # followed by u_ref[Np-2] (the reference itself, up to its last entry)
-    warm0 = ctrl.solve_core(x0, U_ref[0], Y_ref[0], None, None)
+    # (built from the solution's shape only: no extra solve, no extra compilation)
+    shape = jax.eval_shape(lambda c, x_, ur, yr: c.solve_core(x_, ur, yr, None, None), ctrl, x0, U_ref[0], Y_ref[0])
+    warm0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
     warm0 = warm0._replace(u=jnp.concatenate([u_ref[:1], U_ref[0][:-1]]))
     (_, _), (xs, us, ys, info) = lax.scan(body, (x0, warm0), (jnp.arange(steps), noise, U_ref, Y_ref))
     x_all = jnp.concatenate([x0[None], xs])

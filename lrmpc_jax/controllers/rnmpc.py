@@ -431,10 +431,13 @@ class RNMPC(ControllerMixin):
         u0 = warm_u(warm, u_ref, lo, hi)
         c0 = costs_at(u0)
         lam_w = getattr(warm, "multipliers", None)
+        lam_max = (jnp.arange(n_s) == jnp.argmax(c0)).astype(dtype)
         if lam_w is not None and jnp.shape(lam_w) == (n_s,):
             lam0 = jnp.where(jnp.isfinite(lam_w) & (lam_w >= 0), lam_w, 0.0)
+            # an all-zero warm start (e.g. the simulator's first sample) carries no information
+            lam0 = jnp.where(jnp.sum(lam0) > 0, lam0, lam_max)
         else:
-            lam0 = (jnp.arange(n_s) == jnp.argmax(c0)).astype(dtype)
+            lam0 = lam_max
         zero = jnp.asarray(0, jnp.int32)
         s0 = S(u0, jnp.max(c0), c0, lam0, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.asarray(False),
                jnp.asarray(False), jnp.asarray(True))
