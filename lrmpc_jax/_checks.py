@@ -65,11 +65,3 @@ def check_bounds(lo_name, lo, hi_name, hi, *, strict=True):
     if np.any(bad):
         rel = "<" if strict else "<="
         raise ValueError(f"`{lo_name}` must be {rel} `{hi_name}` elementwise, got {lo} and {hi}")
-
-
-def check_x64(where: str):
-    if not jax.config.read("jax_enable_x64"):
-        raise RuntimeError(
-            f"{where}: lrmpc_jax computes in float64; float64 was disabled after import. "
-            "Call `jax.config.update('jax_enable_x64', True)`."
-        )

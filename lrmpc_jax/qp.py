@@ -35,6 +35,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+import numpy as np
+
 from . import _checks
 from . import _results as R_
 
@@ -208,7 +210,7 @@ def solve_box_qp(P, q, lo, hi, *, R=None, s=None, d=None, z0=None, maxiter: Opti
         _checks.check_array("q", q, (n,))
         lo_ = _checks.check_array("lo", lo, (n,), finite=False)
         hi_ = _checks.check_array("hi", hi, (n,), finite=False)
-        if np_any_nan(lo_) or np_any_nan(hi_):
+        if np.isnan(lo_).any() or np.isnan(hi_).any():
             raise ValueError("`lo` and `hi` must not contain NaN")
         _checks.check_bounds("lo", lo_, "hi", hi_, strict=False)
         if R is not None:
@@ -224,9 +226,3 @@ def solve_box_qp(P, q, lo, hi, *, R=None, s=None, d=None, z0=None, maxiter: Opti
             _checks.check_array("z0", z0, (n,))
     f64 = lambda a: None if a is None else jnp.asarray(a, jnp.float64)  # noqa: E731
     return _solve_box_qp_jit(f64(P), f64(q), f64(lo), f64(hi), f64(R), f64(s), f64(d), f64(z0), maxiter=maxiter, tol=tol)
-
-
-def np_any_nan(a) -> bool:
-    import numpy as np
-
-    return bool(np.isnan(np.asarray(a)).any())

@@ -41,6 +41,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _checks
 from . import _results as RES
@@ -232,8 +233,6 @@ def _check_rrls_inputs(A, b, C, V, W, gamma, lo, hi):
         raise ValueError(f"`gamma` must be >= 0, got {float(gamma)}")
     lo = _checks.check_array("lo", lo, (n,), finite=False)
     hi = _checks.check_array("hi", hi, (n,), finite=False)
-    import numpy as np
-
     if np.isnan(lo).any() or np.isnan(hi).any():
         raise ValueError("`lo` and `hi` must not contain NaN")
     _checks.check_bounds("lo", lo, "hi", hi, strict=False)
