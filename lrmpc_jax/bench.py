@@ -594,6 +594,24 @@ def _rss_mb():
     return float("nan")
 
 
+def _aot_compile_mc(ctrl, key, n):
+    """Seconds to lower + compile the batch that ``lj.monte_carlo(ctrl, key, n_runs=n)`` runs (None if the
+    library's internals differ from what this expects). The executable is cached, so the next call reuses it."""
+    try:
+        from .montecarlo import _run_batch_jit, draw_parameters, noise_keys
+        from .references import case1_references
+
+        prob = ctrl.prob
+        ref = case1_references(prob, STEPS)
+        args = (ctrl, jnp.asarray(prob.x0, jnp.float64), ref.u_ref, ref.y_ref, draw_parameters(prob, key, n),
+                noise_keys(key, n), jnp.asarray(0.1, jnp.float64))
+        t0 = time.perf_counter()
+        _run_batch_jit.lower(*args, STEPS, None, "nonfinite").compile()
+        return time.perf_counter() - t0
+    except Exception:  # pragma: no cover - a changed internal signature: fall back to first-call timing
+        return None
+
+
 def mc_worker(n_runs: int, repeats: int, chunk_size: Optional[int], seed: int = 0) -> Dict[str, Any]:
     """Run in its own process: LRMPC Monte-Carlo of ``n_runs``; times and memory."""
     import lrmpc_jax as lj
@@ -602,6 +620,8 @@ def mc_worker(n_runs: int, repeats: int, chunk_size: Optional[int], seed: int = 
     ctrl = lj.LRMPC(prob)
     key = jax.random.PRNGKey(seed)
     rss0 = _rss_mb()
+    aot = _aot_compile_mc(ctrl, key, n_runs if chunk_size is None else min(chunk_size, n_runs))
+    peak_compile = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     first, mc = time_call(lj.monte_carlo, ctrl, key, n_runs=n_runs, chunk_size=chunk_size)
     peak_first = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     result_mb = sum(np.asarray(a).nbytes for a in jax.tree_util.tree_leaves(mc)) / 2 ** 20
@@ -613,7 +633,8 @@ def mc_worker(n_runs: int, repeats: int, chunk_size: Optional[int], seed: int = 
         stats = jax.devices()[0].memory_stats()
     except Exception:  # pragma: no cover
         pass
-    return {"n_runs": n_runs, "times": times, "first_call_s": first, "rss_before_mb": rss0,
+    return {"n_runs": n_runs, "times": times, "first_call_s": first, "aot_compile_s": aot, "rss_before_mb": rss0,
+            "maxrss_after_compile_mb": peak_compile,
             "maxrss_after_first_call_mb": peak_first, "maxrss_mb": peak, "result_mb": result_mb,
             "chunk_size": chunk_size, "jax_memory_stats": stats}
 
@@ -638,7 +659,11 @@ def bench_scaling_mc(ctx: Context, em: Emitter, controllers, pbar=None, chunk_si
         r = json.loads(p.stdout.strip().splitlines()[-1])
         med = statistics.median(r["times"])
         em.emit("scaling_mc", r["times"], controller="LRMPC", implementation="jax", unit="s", n_runs=n, steps=STEPS,
-                per_run_ms=1e3 * med / n, runs_per_s=n / med, compile_s=max(r["first_call_s"] - med, 0.0),
+                per_run_ms=1e3 * med / n, runs_per_s=n / med,
+                compile_s=r["aot_compile_s"] if r.get("aot_compile_s") is not None else max(r["first_call_s"] - med, 0.0),
+                compile_method="lower().compile() of the batch" if r.get("aot_compile_s") is not None
+                else "first call minus timed call",
+                peak_rss_after_compile_mb=r.get("maxrss_after_compile_mb"),
                 first_call_s=r["first_call_s"], peak_rss_mb=r["maxrss_mb"],
                 peak_rss_after_first_call_mb=r["maxrss_after_first_call_mb"], rss_before_mb=r["rss_before_mb"],
                 result_mb=r["result_mb"], chunk_size=r["chunk_size"], jax_memory_stats=r["jax_memory_stats"],

@@ -105,22 +105,42 @@ def _check_differentiable(ctrl):
         raise ValueError("RNMPC is not differentiable (min-max solutions are non-smooth); tune NMPC or LRMPC")
 
 
+def _objective_impl(params, ctrl, thetas, keys, x0, u_ref, y_ref, rho, noise_std, *, steps, parametrization, light):
+    V, W = weights_from_params(params, ctrl.prob.Np, parametrization)
+    return closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_ref, y_ref, steps=steps, rho=rho,
+                                 noise_std=noise_std, light=light)
+
+
+_STATIC = ("steps", "parametrization", "light")
+_objective = jax.jit(_objective_impl, static_argnames=_STATIC)
+_objective_vg = jax.jit(jax.value_and_grad(_objective_impl), static_argnames=_STATIC)
+
+
 def make_objective(ctrl, key, *, n_runs=8, steps=144, spread=0.3, rho=0.0, noise_std=0.1, parametrization="log-diag",
                    references=None, light=None):
-    """A jitted ``loss(params)`` and ``value_and_grad(params)`` on fixed draws from ``key``."""
+    """``loss(params)`` and ``value_and_grad(params)`` on fixed draws from ``key``.
+
+    The draws are arguments of one module-level jitted function (not constants baked
+    into a closure), so train and held-out objectives with the same number of runs
+    share one compilation.
+    """
     _check_differentiable(ctrl)
     prob = ctrl.prob
+    weights_from_params(params_from_weights(prob.V, prob.W, parametrization), prob.Np, parametrization)
     thetas = draw_parameters(prob, key, n_runs, spread)
     keys = noise_keys(key, n_runs)
     ref = case1_references(prob, steps) if references is None else references
-    u_ref, y_ref = jnp.asarray(ref[0]), jnp.asarray(ref[1])
+    args = (ctrl, thetas, keys, prob.x0, jnp.asarray(ref[0]), jnp.asarray(ref[1]), jnp.asarray(rho, jnp.float64),
+            jnp.asarray(noise_std, jnp.float64))
+    kw = dict(steps=steps, parametrization=parametrization, light=light)
 
     def loss(params):
-        V, W = weights_from_params(params, prob.Np, parametrization)
-        return closed_loop_objective(ctrl, V, W, thetas, keys, prob.x0, u_ref, y_ref, steps=steps, rho=rho,
-                                     noise_std=noise_std, light=light)
+        return _objective(params, *args, **kw)
 
-    return jax.jit(loss), jax.jit(jax.value_and_grad(loss))
+    def value_and_grad(params):
+        return _objective_vg(params, *args, **kw)
+
+    return loss, value_and_grad
 
 
 def tune(ctrl, key, *, n_train: int = 8, n_test: int = 32, steps: int = 144, iterations: int = 30,

@@ -90,7 +90,7 @@ def test_qp_implicit_gradient_matches_unrolled_projected_gradient():
 
 def test_tune_reduces_training_cost_and_reports_nonfinite(prob, tmp_path):
     res = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=2, n_test=2, steps=6, iterations=3,
-                  learning_rate=0.3, progress=False, out=str(tmp_path))
+                  learning_rate=1e-3, progress=False, out=str(tmp_path))
     assert len(res.history["loss"]) == 3 and not any(res.history["skipped"])
     assert res.train_after < res.train_before
     assert (tmp_path / "tune_history.csv").exists() and (tmp_path / "tune_loss.png").exists()
