@@ -35,6 +35,14 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     # the kernel inherits this process's environment; kernel "python3" is ipykernel run by
     # this interpreter (jupyter_client substitutes sys.executable for the spec's "python")
     monkeypatch.setenv("LRMPC_NOTEBOOK_QUICK", "1")
+    # share the test session's persistent XLA cache (conftest.py) with the kernels, so
+    # programs compiled by one notebook (or by earlier tests) are not compiled again
+    import jax
+
+    cache = jax.config.jax_compilation_cache_dir
+    if cache:
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
     client = nbclient.NotebookClient(nb, timeout=TIMEOUT_S, kernel_name="python3",
                                      resources={"metadata": {"path": str(tmp_path)}})
     t0 = time.perf_counter()
