@@ -43,8 +43,9 @@ Measurements (``--only`` takes these names and/or controller names, comma-separa
     Np x k; the scipy side finite-differences all 6 and keeps k columns.
 ``scaling_mc``
     ``lj.monte_carlo`` of LRMPC against runs in {1, 10, 100, 1000, 10000}
-    (``--quick``: {1, 10, 100}), each size in its own subprocess so that its
-    peak resident memory (``ru_maxrss``) is its own.
+    (``--quick``: {1, 10, 100}), and 10000 runs with ``chunk_size=100``, each in
+    its own subprocess so that its peak resident memory (``VmHWM``) is its own;
+    compile time from ``lower().compile()`` of the batch.
 
 Speed-up lines (``implementation: "scipy/jax"``, ``unit: "x"``) give scipy's
 median over JAX's median (``ratio_of_means`` too) and the issue-6 target:
@@ -583,15 +584,32 @@ def bench_scaling_ntheta(ctx: Context, em: Emitter, controllers, pbar=None):
 # --------------------------------------------------------------------- Monte-Carlo scaling (subprocesses)
 
 
-def _rss_mb():
+def _proc_status_mb(field):
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024.0
     except OSError:  # pragma: no cover
         pass
-    return float("nan")
+    return None
+
+
+def _rss_mb():
+    """Current resident memory (MB)."""
+    v = _proc_status_mb("VmRSS")
+    return float("nan") if v is None else v
+
+
+def _peak_rss_mb():
+    """Peak resident memory of this process image (MB): ``VmHWM``, which starts afresh at exec.
+
+    (``ru_maxrss`` does not: on Linux a child started by fork/vfork + exec inherits
+    the parent's high-water mark, so a subprocess of a 1.6 GB benchmark process
+    reports >= 1.6 GB whatever it does. It is the fallback where /proc is missing.)
+    """
+    v = _proc_status_mb("VmHWM")
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 if v is None else v
 
 
 def _aot_compile_mc(ctrl, key, n):
@@ -621,13 +639,18 @@ def mc_worker(n_runs: int, repeats: int, chunk_size: Optional[int], seed: int = 
     key = jax.random.PRNGKey(seed)
     rss0 = _rss_mb()
     aot = _aot_compile_mc(ctrl, key, n_runs if chunk_size is None else min(chunk_size, n_runs))
-    peak_compile = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    peak_compile = _peak_rss_mb()
     first, mc = time_call(lj.monte_carlo, ctrl, key, n_runs=n_runs, chunk_size=chunk_size)
-    peak_first = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    peak_first = _peak_rss_mb()
     result_mb = sum(np.asarray(a).nbytes for a in jax.tree_util.tree_leaves(mc)) / 2 ** 20
     del mc
-    times = timeit(lj.monte_carlo, ctrl, key, n_runs=n_runs, chunk_size=chunk_size, repeats=repeats, warmup=0)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if repeats > 0:
+        times = timeit(lj.monte_carlo, ctrl, key, n_runs=n_runs, chunk_size=chunk_size, repeats=repeats, warmup=0)
+    elif aot is not None:  # compiled ahead of time: the first call was already a run
+        times = [first]
+    else:
+        times = timeit(lj.monte_carlo, ctrl, key, n_runs=n_runs, chunk_size=chunk_size, repeats=1, warmup=0)
+    peak = _peak_rss_mb()
     stats = None
     try:
         stats = jax.devices()[0].memory_stats()
@@ -643,11 +666,14 @@ def bench_scaling_mc(ctx: Context, em: Emitter, controllers, pbar=None, chunk_si
     """LRMPC Monte-Carlo time and peak memory against the number of runs (one subprocess per size)."""
     if "LRMPC" not in controllers:
         return
-    sizes = (1, 10, 100) if ctx.quick else (1, 10, 100, 1000, 10000)
-    for n in sizes:
-        _status(pbar, f"scaling_mc {n} runs")
-        reps = 1 if (n >= 1000 or ctx.quick) else 3
-        chunk = chunk_size if (chunk_size and n > chunk_size) else None
+    sizes = [(1, None), (10, None), (100, None)]
+    if not ctx.quick:
+        sizes += [(1000, None), (10000, None), (10000, 100)]
+    for n, chunk in sizes:
+        _status(pbar, f"scaling_mc {n} runs" + (f" (chunk_size {chunk})" if chunk else ""))
+        reps = 0 if n >= 1000 else (1 if ctx.quick else 3)  # 0: the first call after the AOT compile is the run
+        if chunk is None and chunk_size and n > chunk_size:
+            chunk = chunk_size
         cmd = [sys.executable, "-m", "lrmpc_jax.bench", "--mc-worker", str(n), "--repeats", str(reps),
                "--seed", str(ctx.seed)] + (["--chunk", str(chunk)] if chunk else [])
         p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -667,8 +693,9 @@ def bench_scaling_mc(ctx: Context, em: Emitter, controllers, pbar=None, chunk_si
                 first_call_s=r["first_call_s"], peak_rss_mb=r["maxrss_mb"],
                 peak_rss_after_first_call_mb=r["maxrss_after_first_call_mb"], rss_before_mb=r["rss_before_mb"],
                 result_mb=r["result_mb"], chunk_size=r["chunk_size"], jax_memory_stats=r["jax_memory_stats"],
-                memory_note="peak_rss_mb: ru_maxrss of a fresh process per size (includes import + compile); "
-                            "result_mb: bytes of the returned pytree")
+                memory_note="peak_rss_mb: VmHWM (peak resident memory) of a fresh process per size, import + "
+                            "compile included; peak_rss_after_compile_mb: the same before the first run; "
+                            "rss_before_mb: after import; result_mb: bytes of the returned pytree")
         _tick(pbar)
 
 
@@ -713,7 +740,7 @@ def run_suite(quick: bool = False, only=None, jsonl: Optional[str] = None, progr
     ctx = Context(quick, seed)
     em = Emitter(stream, jsonl)
     per_ctrl = {"per_sample", "closed_loop", "monte_carlo"}
-    fixed = {"scaling_np": 4, "scaling_ntheta": 2 if quick else 4, "scaling_mc": 3 if quick else 5}
+    fixed = {"scaling_np": 4, "scaling_ntheta": 2 if quick else 4, "scaling_mc": 3 if quick else 6}
     total = sum(len(ctrls) if b in per_ctrl else (fixed[b] if "LRMPC" in ctrls else 0) for b in benches)
     pbar = tqdm(total=total, file=sys.stderr, disable=not progress, unit="task", dynamic_ncols=True)
     t0 = time.perf_counter()
@@ -829,12 +856,16 @@ def markdown(records: List[Dict[str, Any]]) -> str:
     rows = by("scaling_mc")
     if rows:
         out += ["## LRMPC Monte-Carlo against the number of runs (one vmapped call, fresh process per size)", "",
-                "| runs | time [s] | per run [ms] | runs/s | compile [s] | peak RSS [MB] | result [MB] | chunk |",
-                "|---|---|---|---|---|---|---|---|"]
+                "| runs | chunk_size | time [s] | per run [ms] | runs/s | compile [s] | peak RSS after compile [MB] | "
+                "peak RSS [MB] | result [MB] |", "|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            out.append(f"| {r['n_runs']} | {_g(r['median'])} | {_g(r.get('per_run_ms'))} | {_g(r.get('runs_per_s'))} "
-                       f"| {_g(r.get('compile_s'))} | {_g(r.get('peak_rss_mb'))} | {_g(r.get('result_mb'))} | "
-                       f"{r.get('chunk_size') or '-'} |")
+            out.append(f"| {r['n_runs']} | {r.get('chunk_size') or '-'} | {_g(r['median'])} | "
+                       f"{_g(r.get('per_run_ms'))} | {_g(r.get('runs_per_s'))} | {_g(r.get('compile_s'))} | "
+                       f"{_g(r.get('peak_rss_after_compile_mb'))} | {_g(r.get('peak_rss_mb'))} | "
+                       f"{_g(r.get('result_mb'))} |")
+        out.append("")
+        out.append("Peak RSS: `VmHWM` of a fresh process per size (import and compile included; about 210 MB after "
+                   "`import lrmpc_jax`).")
         out.append("")
     rows = [r for r in records if r["implementation"] == "scipy/jax"]
     if rows:

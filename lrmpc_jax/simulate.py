@@ -161,6 +161,9 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
     shape = jax.eval_shape(lambda c, x_, ur, yr: c.solve_core(x_, ur, yr, None, None), ctrl, x0, U_ref[0], Y_ref[0])
     warm0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
     warm0 = warm0._replace(u=jnp.concatenate([u_ref[:1], U_ref[0][:-1]]))
+    # rematerialise each sample in reverse mode (tuning): keeps gradient memory O(steps * state)
+    # instead of storing every solver intermediate of every sample; no effect on the forward pass
+    body = jax.checkpoint(body)
     (_, _), (xs, us, ys, info) = lax.scan(body, (x0, warm0), (jnp.arange(steps), noise, U_ref, Y_ref))
     x_all = jnp.concatenate([x0[None], xs])
     err = jax.vmap(model.output)(xs) - y_ref[:steps]
