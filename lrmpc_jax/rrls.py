@@ -133,79 +133,202 @@ def _lower_level(prep, lo, hi, t, z0, maxiter):
     return qp, J, lam
 
 
-def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: int = 40, search: str = "golden",
+class SecantResult(NamedTuple):
+    """Result of :func:`_secant_search` (the fields :class:`GoldenResult` has, for the caller)."""
+
+    x: jax.Array
+    f: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    at_lower: jax.Array
+    at_upper: jax.Array
+    evaluations: jax.Array
+
+
+def _mu_norm(prep, qp):
+    return jnp.sqrt(jnp.sum(jnp.where(prep.keep, qp.mu, 0.0) ** 2))
+
+
+def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxiter, qp_maxiter, rtol=1e-12):
+    """Root of psi(g) = 1/|mu(g)| - 1/(2 gamma) on [g_lo, g_hi], g = lambda - lambda_min.
+
+    By the envelope theorem dJ/dlambda = gamma^2 - |mu|^2/4, so psi has the sign of
+    dJ/dlambda and is increasing (J is convex in lambda); its root is lambda*.
+    The reciprocal form is the Moré-Sorensen trick of trust-region solvers: with a
+    fixed active set and one penalty row, 1/|mu| is exactly affine in g, so the
+    secant steps converge in a few iterations. Illinois-modified regula falsi keeps
+    the root bracketed (superlinear convergence); a step that falls outside the
+    bracket by rounding is replaced by a bisection.
+    The loop is a ``while_loop`` (under ``vmap`` it runs the batch's largest
+    iteration count; lanes with ``start_done`` never evaluate anything).
+    """
+    inv2g = 0.5 / jnp.sqrt(prep.gamma2)
+
+    def psi_at(g, z_prev):
+        t = jnp.log(g / prep.scale)
+        qp, J, _ = _lower_level(prep, lo, hi, t, z_prev, qp_maxiter)
+        m = _mu_norm(prep, qp)
+        return 1.0 / jnp.maximum(m, jnp.finfo(m.dtype).tiny) - inv2g, J, lax.stop_gradient(qp.z)
+
+    class S(NamedTuple):
+        a: jax.Array
+        fa: jax.Array
+        b: jax.Array
+        fb: jax.Array
+        have_b: jax.Array
+        side: jax.Array  # +1: the last two updates moved b, -1: moved a (Illinois)
+        z: jax.Array
+        best: jax.Array
+        best_J: jax.Array
+        it: jax.Array
+        done: jax.Array
+
+    def cond(s):
+        return (~s.done) & (s.it < maxiter)
+
+    def body(s):
+        sec = s.b - s.fb * (s.b - s.a) / (s.fb - s.fa)
+        geo = jnp.sqrt(s.a * s.b)
+        ok = jnp.isfinite(sec) & (sec > s.a) & (sec < s.b)
+        # bisection (geometric while the bracket spans decades) when the secant step
+        # is not strictly inside the bracket (rounding)
+        mid = jnp.where(s.b > 1e3 * s.a, geo, 0.5 * (s.a + s.b))
+        c = jnp.where(s.have_b, jnp.where(ok, sec, mid), s.b)
+        fc, Jc, zc = psi_at(c, s.z)
+        fc = jnp.where(jnp.isnan(fc), jnp.inf, fc)
+        first = ~s.have_b
+        right = fc >= 0  # root in [a, c]
+        # Illinois: halve the stale end's value when the same end is kept twice
+        fa_keep = jnp.where(s.side == 1, 0.5 * s.fa, s.fa)
+        fb_keep = jnp.where(s.side == -1, 0.5 * s.fb, s.fb)
+        a = jnp.where(first | right, s.a, c)
+        fa = jnp.where(first, s.fa, jnp.where(right, fa_keep, fc))
+        b = jnp.where(first | right, c, s.b)
+        fb = jnp.where(first, fc, jnp.where(right, fc, fb_keep))
+        side = jnp.where(first, 0, jnp.where(right, 1, -1)).astype(jnp.int32)
+        better = jnp.abs(fc) <= jnp.abs(s.best_J)  # (best_J holds |psi| of best)
+        best = jnp.where(better | first, c, s.best)
+        best_J = jnp.where(better | first, jnp.abs(fc), s.best_J)
+        conv = (jnp.abs(fc) <= rtol * inv2g) | ((b - a) <= rtol * b)
+        return S(a, fa, b, fb, jnp.asarray(True), side, zc, best, best_J, s.it + 1,
+                 conv & ~first | (first & (fc < 0)))
+
+    s0 = S(g_lo, psi_lo, g_hi, jnp.asarray(jnp.inf, g_lo.dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32),
+           z_lo, g_lo, jnp.asarray(jnp.inf, g_lo.dtype), jnp.asarray(0, jnp.int32), start_done)
+    s = lax.while_loop(cond, body, s0)
+    # psi(g_hi) < 0: the root lies beyond the rigorous upper bound (cannot happen in
+    # exact arithmetic); reported as at_upper
+    at_upper = s.have_b & (s.fb < 0) & (s.b >= g_hi)
+    x = jnp.where(at_upper, s.b, s.best)
+    t = jnp.log(x / prep.scale)
+    return SecantResult(t, jnp.asarray(jnp.nan, g_lo.dtype), jnp.log(s.a / prep.scale), jnp.log(s.b / prep.scale),
+                        jnp.asarray(False), at_upper, s.it.astype(jnp.int32))
+
+
+SEARCHES = ("secant", "golden", "grid")
+
+
+def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: int = 40, search: str = "secant",
               qp_maxiter=None) -> RRLSSolution:
     """Jit/vmap-friendly robust regularised least squares (no input checks).
 
     Args:
         A: [p, n]; b: [p]; C: [p, m]; V: [n, n] PSD; W: [p, p] SPD; gamma >= 0;
         lo, hi: [n] bounds; z0: optional [n] QP warm start.
-        iterations: golden-section iterations (static); search: "golden" or
-            "grid" (parallel: 8 candidates per iteration, vmapped).
+        iterations: for "golden", the golden-section iterations (static); for
+            "secant", the iteration limit; for "grid", the rounds (8 candidates each).
+        search: "secant" (default: safeguarded secant on the optimality condition
+            dJ/dlambda = 0, a few QPs), "golden" (the paper's golden-section search
+            on log(lambda - lambda_min)) or "grid" (parallel: 8 candidates per
+            iteration, vmapped).
 
     Returns:
         :class:`RRLSSolution`.
     """
+    if search not in SEARCHES:
+        raise ValueError(f"`search` must be one of {SEARCHES}, got {search!r}")
     n = A.shape[1]
     z0 = jnp.clip(jnp.zeros(n, A.dtype) if z0 is None else z0, lo, hi)
     prep = _prepare(A, b, C, V, W, gamma)
     t_lo = jnp.log(HARD_CASE_EPS)
-    # rigorous upper bracket: J(lambda) >= lambda gamma^2  =>  lambda* <= J(lambda_0)/gamma^2
-    _, J0, lam0 = _lower_level(prep, lo, hi, jnp.asarray(0.0), z0, qp_maxiter)
-    lam_hi = J0 / jnp.maximum(prep.gamma2, jnp.finfo(A.dtype).tiny)
-    t_hi = jnp.log(jnp.maximum((lam_hi - prep.sigma1) / prep.scale, 1.0)) + 1e-3
-    t_hi = jnp.where(jnp.isfinite(t_hi), jnp.minimum(t_hi, 700.0), 700.0)
-
-    def f(t):
-        return _lower_level(prep, lo, hi, t, z0, qp_maxiter)[1]
+    tiny = jnp.finfo(A.dtype).tiny
 
     # Hard-case test at the lower end: by the envelope theorem
     # dJ/dlambda = gamma^2 - sum_i (q_i^T r)^2/(lambda - sigma_i)^2 = gamma^2 - |mu|^2/4,
     # and J is convex, so dJ/dlambda >= 0 at lambda_min^+ means lambda* = lambda_min^+.
-    qp_lo, J_lo, _ = _lower_level(prep, lo, hi, t_lo, z0, qp_maxiter)
+    qp_lo, J_lo, lam_lo = _lower_level(prep, lo, hi, t_lo, z0, qp_maxiter)
     slope_lo = prep.gamma2 - 0.25 * jnp.sum(jnp.where(prep.keep, qp_lo.mu, 0.0) ** 2)
     degenerate = ~jnp.any(prep.keep)
     skip = (slope_lo >= 0.0) | degenerate
+    z_lo = lax.stop_gradient(qp_lo.z)
 
     def edge():
-        return GoldenResult(t_lo, J_lo, t_lo, t_lo, jnp.asarray(True), jnp.asarray(False), jnp.asarray(1, jnp.int32))
+        return GoldenResult(t_lo, J_lo, t_lo, t_lo, jnp.asarray(True), jnp.asarray(False), jnp.asarray(0, jnp.int32))
 
-    def search_fn():
-        if search == "golden":
-            # thread the QP solution through the search: neighbouring lambdas share
-            # their active set, so each warm-started QP takes ~1 iteration
-            def f_warm(t, z_prev):
-                qp, J, _ = _lower_level(prep, lo, hi, t, z_prev, qp_maxiter)
-                return J, lax.stop_gradient(qp.z)
+    if search == "secant":
+        # rigorous upper end: J(lambda) >= lambda gamma^2 and J(lambda*) <= J(lambda_lo)
+        g_lo = prep.scale * HARD_CASE_EPS
+        lam_hi = lax.stop_gradient(J_lo) / jnp.maximum(prep.gamma2, tiny)
+        g_hi = jnp.maximum((lam_hi - prep.sigma1) * (1.0 + 1e-9), 4.0 * g_lo)
+        g_hi = jnp.where(jnp.isfinite(g_hi), g_hi, prep.scale * 1e300)
+        m_lo = _mu_norm(prep, qp_lo)
+        psi_lo = 1.0 / jnp.maximum(m_lo, tiny) - 0.5 / jnp.sqrt(jnp.maximum(prep.gamma2, tiny))
+        sr = _secant_search(prep, lo, hi, lax.stop_gradient(g_lo), lax.stop_gradient(g_hi),
+                            lax.stop_gradient(psi_lo), z_lo, skip, maxiter=iterations, qp_maxiter=qp_maxiter)
+        res = GoldenResult(jnp.where(skip, t_lo, sr.x), jnp.asarray(jnp.nan), jnp.where(skip, t_lo, sr.lower),
+                           jnp.where(skip, t_lo, sr.upper), skip, sr.at_upper & ~skip, sr.evaluations)
+    else:
+        # rigorous upper bracket: J(lambda) >= lambda gamma^2  =>  lambda* <= J(lambda_0)/gamma^2
+        _, J0, lam0 = _lower_level(prep, lo, hi, jnp.asarray(0.0), z0, qp_maxiter)
+        lam_hi = J0 / jnp.maximum(prep.gamma2, tiny)
+        t_hi = jnp.log(jnp.maximum((lam_hi - prep.sigma1) / prep.scale, 1.0)) + 1e-3
+        t_hi = jnp.where(jnp.isfinite(t_hi), jnp.minimum(t_hi, 700.0), 700.0)
 
-            return golden_section(f_warm, t_lo, t_hi, iterations=iterations, f_lower=J_lo,
-                                  carry=lax.stop_gradient(qp_lo.z))
-        return grid_search(f, t_lo, t_hi, iterations=iterations)
+        def f(t):
+            return _lower_level(prep, lo, hi, t, z0, qp_maxiter)[1]
 
-    if search not in ("golden", "grid"):
-        raise ValueError(f"`search` must be 'golden' or 'grid', got {search!r}")
-    res = lax.cond(skip, edge, search_fn)
+        def search_fn():
+            if search == "golden":
+                # thread the QP solution through the search: neighbouring lambdas share
+                # their active set, so each warm-started QP takes ~1 iteration
+                def f_warm(t, z_prev):
+                    qp, J, _ = _lower_level(prep, lo, hi, t, z_prev, qp_maxiter)
+                    return J, lax.stop_gradient(qp.z)
+
+                return golden_section(f_warm, t_lo, t_hi, iterations=iterations, f_lower=J_lo, carry=z_lo)
+            return grid_search(f, t_lo, t_hi, iterations=iterations)
+
+        res = lax.cond(skip, edge, search_fn)
+        res = res._replace(evaluations=res.evaluations + 1)  # J(lambda_0)
+
+    hard = res.at_lower | degenerate
     # Differentiable lambda*: the search's comparisons carry no derivative, so in the
     # interior case t* is refined by one Newton step on dJ/dt = 0 whose derivative is
     # the implicit-function-theorem one, dt*/dp = -(d J_t/dp) / J_tt (value unchanged
-    # to first order, since J_t(t*) ~ 0). In the hard case t* = t_lo is a constant.
+    # to first order, since J_t(t*) ~ 0). In the hard case t* = t_lo is a constant and
+    # the QP at the lower end is the answer (both branches are differentiable).
     t_star = lax.stop_gradient(res.x)
-    z_star = lax.stop_gradient(qp_lo.z)
 
-    def dJ_dt(t):
-        qp_t, _, _ = _lower_level(prep, lo, hi, t, z_star, qp_maxiter)
-        return (prep.gamma2 - 0.25 * jnp.sum(jnp.where(prep.keep, qp_t.mu, 0.0) ** 2)) * prep.scale * jnp.exp(t)
+    def interior():
+        def dJ_dt(t):
+            qp_t, _, _ = _lower_level(prep, lo, hi, t, z_lo, qp_maxiter)
+            return (prep.gamma2 - 0.25 * jnp.sum(jnp.where(prep.keep, qp_t.mu, 0.0) ** 2)) * prep.scale * jnp.exp(t)
 
-    d1, d2 = jax.jvp(dJ_dt, (t_star,), (jnp.ones_like(t_star),))
-    d2 = lax.stop_gradient(d2)
-    newton = (~res.at_lower) & (~res.at_upper) & (d2 > 0) & jnp.isfinite(d1) & jnp.isfinite(d2)
-    step = jnp.where(newton, d1 / jnp.where(newton, d2, 1.0), 0.0)
-    # keep the Newton step only when it stays inside the final bracket (it then also
-    # refines t* quadratically, which makes the closed loop smooth in the data)
-    step = jnp.where(jnp.abs(lax.stop_gradient(step)) <= (res.upper - res.lower) + 1e-12, step, lax.stop_gradient(step) * 0.0)
-    t_use = t_star - step  # derivative: dt*/dp = -(dJ_t/dp) / J_tt
-    qp, J, lam = _lower_level(prep, lo, hi, t_use, z0, qp_maxiter)
-    hard = res.at_lower | degenerate
+        d1, d2 = jax.jvp(dJ_dt, (t_star,), (jnp.ones_like(t_star),))
+        d2 = lax.stop_gradient(d2)
+        newton = (~res.at_upper) & (d2 > 0) & jnp.isfinite(d1) & jnp.isfinite(d2)
+        step = jnp.where(newton, d1 / jnp.where(newton, d2, 1.0), 0.0)
+        # keep the Newton step only when it stays inside the final bracket (it then also
+        # refines t* quadratically, which makes the closed loop smooth in the data)
+        width = lax.stop_gradient(res.upper - res.lower)
+        step = jnp.where(jnp.abs(lax.stop_gradient(step)) <= width + 1e-12, step, lax.stop_gradient(step) * 0.0)
+        t_use = t_star - step  # derivative: dt*/dp = -(dJ_t/dp) / J_tt
+        return _lower_level(prep, lo, hi, t_use, z_lo, qp_maxiter)
+
+    def at_edge():
+        return qp_lo, J_lo, lam_lo
+
+    qp, J, lam = lax.cond(hard, at_edge, interior)
     lam = jnp.where(hard, prep.sigma1, lam)
     at_upper = res.at_upper & ~degenerate
     finite = jnp.all(jnp.isfinite(qp.z)) & jnp.isfinite(J)
@@ -213,7 +336,8 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: int = 40, se
                        jnp.where(~qp.converged, RES.QP_NOT_CONVERGED,
                                  jnp.where(at_upper, RES.LINESEARCH_FAILED, RES.SUCCESSFUL))).astype(jnp.int32)
     converged = finite & qp.converged & ~at_upper
-    return RRLSSolution(qp.z, lam, J, prep.sigma1, hard, at_upper, converged, res.evaluations + 3,
+    n_eval = res.evaluations + 1 + jnp.where(hard, 0, 2)  # lower end; Newton + final QP
+    return RRLSSolution(qp.z, lam, J, prep.sigma1, hard, at_upper, converged, n_eval.astype(jnp.int32),
                         qp.iterations, qp.kkt_error, status)
 
 
@@ -245,7 +369,7 @@ def _check_rrls_inputs(A, b, C, V, W, gamma, lo, hi):
 _rrls_jit = jax.jit(rrls_core, static_argnames=("iterations", "search", "qp_maxiter"))
 
 
-def rrls(A, b, C, V, W, gamma, lo, hi, *, iterations: int = 40, search: str = "golden", full_output: bool = False):
+def rrls(A, b, C, V, W, gamma, lo, hi, *, iterations: int = 40, search: str = "secant", full_output: bool = False):
     """Exact box-constrained robust regularised least squares (SPEC section 3).
 
     ``min_{lo <= z <= hi} max_{||xi|| <= gamma} ||z||_V^2 + ||A z - b + C xi||_W^2``
@@ -253,8 +377,10 @@ def rrls(A, b, C, V, W, gamma, lo, hi, *, iterations: int = 40, search: str = "g
     Args:
         A: [p, n]; b: [p]; C: [p, m]; V: [n, n] PSD; W: [p, p] SPD;
         gamma: ball radius (>= 0); lo, hi: [n] bounds with lo <= hi.
-        iterations: golden-section iterations on log(lambda - lambda_min).
-        search: "golden" (default, the paper's) or "grid" (vmapped candidates).
+        iterations: golden-section iterations on log(lambda - lambda_min) for
+            "golden"; the iteration limit for "secant"; rounds for "grid".
+        search: "secant" (default), "golden" (the paper's) or "grid" (vmapped
+            candidates); all three find the same lambda* (J is convex in lambda).
         full_output: return the :class:`RRLSSolution` (status, hard-case flag, ...).
 
     Returns:

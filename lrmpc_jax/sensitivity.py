@@ -13,16 +13,66 @@ import jax.numpy as jnp
 from . import _checks
 from jax import lax
 
-from .integrate import predict, rollout, step_sample  # noqa: F401
+from .integrate import predict, rk4_step, rollout, step_sample  # noqa: F401
+
+
+def substep_states(model, x, u_seq, w, theta, Td: float, n_sub: int):
+    """The nominal rollout with every RK4 substep state recorded.
+
+    Returns:
+        xs [Np, nx] (states x_{k+1..k+Np}, as :func:`~lrmpc_jax.integrate.rollout`)
+        and xsub [Np, n_sub, nx] (the state at the start of each substep).
+    """
+
+    def sample(x_, u):
+        def sub(xx, _):
+            return rk4_step(model.rhs, xx, u, w, theta, Td), xx
+
+        x_end, xsub = lax.scan(sub, x_, None, length=n_sub)
+        return x_end, (x_end, xsub)
+
+    _, (xs, xsub) = lax.scan(sample, x, u_seq)
+    return xs, xsub
+
+
+def _compose(Phi, Psi):
+    """Compose the affine tangent maps of the substeps of each sample.
+
+    Phi [n_sub, Np, nx, nx] and Psi [n_sub, Np, nx, k] are the substep Jacobians
+    with respect to the state and to the k parameters (u, theta); returns
+    S [Np, nx, nx + k] = d x_end / d (x_start, u, theta). The chain rule
+    S = M_{n-1} o ... o M_0 of the maps M_s = [Phi_s, Psi_s] is evaluated as a
+    balanced tree (log2(n_sub) levels of pairwise products, written elementwise:
+    no small ``dot`` calls), which vectorises well under ``vmap``.
+    """
+    n, Np, nx, k = Psi.shape
+    ident = jnp.concatenate([jnp.eye(nx, dtype=Phi.dtype), jnp.zeros((nx, k), Phi.dtype)], axis=1)
+    M = jnp.concatenate([Phi, Psi], axis=-1)  # [n, Np, nx, nx + k]
+    while n > 1:
+        if n % 2:  # pad with the identity map (appended last: applied after all others)
+            M = jnp.concatenate([M, jnp.broadcast_to(ident, (1, Np, nx, nx + k))])
+            n += 1
+        first, then = M[0::2], M[1::2]
+        acc = jnp.concatenate([jnp.zeros_like(then[..., :nx]), then[..., nx:]], axis=-1)
+        for j in range(nx):
+            acc = acc + then[..., :, j, None] * first[..., None, j, :]
+        M = acc
+        n //= 2
+    return M[0]
 
 
 def sample_jacobians(prob, x, u_seq, w=None, theta=None, *, wrt_theta=True):
     """Nominal rollout and the one-sample Jacobians of g along it.
 
-    The Jacobians of the one-sample map g(x_j, u_j, theta) with respect to
-    (x_j, u_j, theta) come from ``jax.jacfwd``; the Np samples are differentiated
-    in parallel (``vmap``) from the nominal states, which cuts the sequential
-    depth from Np*n_sub RK4 steps to n_sub.
+    The Jacobians of the one-sample map g(x_j, u_j, theta) (``n_sub`` RK4
+    substeps) with respect to (x_j, u_j, theta) are computed parallel in time:
+    ``jax.jacfwd`` of ONE RK4 substep at every substep state of the nominal
+    rollout (all ``Np * n_sub`` of them in one vmapped call), then composed by the
+    chain rule along each sample. This is the same forward-mode derivative as
+    ``jax.jacfwd`` of the whole ``n_sub``-step map (checked in the tests, ~1e-15),
+    but its sequential depth is that of the primal rollout only: on CPU about
+    1.5x faster for one solve and for vmapped batches than differentiating through
+    the substep loop.
 
     With ``wrt_theta=False`` only (x, u) are differentiated and T is zero.
 
@@ -33,21 +83,27 @@ def sample_jacobians(prob, x, u_seq, w=None, theta=None, *, wrt_theta=True):
     model = prob.model
     theta = prob.theta_nom if theta is None else theta
     w = prob.w if w is None else w
-    nx = model.nx
-    xs, ys = rollout(model, x, u_seq, w, theta, prob.Td, prob.n_sub)
-    x_starts = jnp.concatenate([x[None], xs[:-1]])
+    nx, nth = model.nx, theta.shape[0]
+    Np = u_seq.shape[0]
+    xs, xsub = substep_states(model, x, u_seq, w, theta, prob.Td, prob.n_sub)
+    ys = jax.vmap(model.output)(xs)
 
-    def jac_one(xj, uj):
+    def step_jac(xj, uj):
         def g(v):
             th = v[nx + 1:] if wrt_theta else theta
-            return step_sample(model.rhs, v[:nx], v[nx], w, th, prob.Td, prob.n_sub)
+            return rk4_step(model.rhs, v[:nx], v[nx], w, th, prob.Td)
 
         v0 = jnp.concatenate([xj, uj[None], theta] if wrt_theta else [xj, uj[None]])
         J = jax.jacfwd(g)(v0)
-        T = J[:, nx + 1:] if wrt_theta else jnp.zeros((nx, theta.shape[0]), J.dtype)
-        return J[:, :nx], J[:, nx], T
+        return J[:, :nx], J[:, nx:]
 
-    A, B, T = jax.vmap(jac_one)(x_starts, u_seq)
+    # substep-major layout [n_sub, Np, ...] for the composition scan
+    X = jnp.swapaxes(xsub, 0, 1)
+    Uv = jnp.broadcast_to(u_seq[None, :], (prob.n_sub, Np))
+    Phi, Psi = jax.vmap(jax.vmap(step_jac))(X, Uv)
+    S = _compose(Phi, Psi)
+    A, B = S[:, :, :nx], S[:, :, nx]
+    T = S[:, :, nx + 1:] if wrt_theta else jnp.zeros((Np, nx, nth), S.dtype)
     return ys, xs, A, B, T
 
 

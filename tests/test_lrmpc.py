@@ -439,12 +439,20 @@ def test_ellipsoid_runs_and_differs(ellipsoid_batch, ball_batch):
     assert np.all(np.asarray(ell.value) < np.asarray(ball_batch.value))
 
 
-def test_golden_and_grid_agree(prob, batch, ball_batch):
-    grid = _vsolve(lj.LRMPC(prob, search="grid", iterations=12), batch)
-    np.testing.assert_allclose(np.asarray(grid.u), np.asarray(ball_batch.u), rtol=0, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(grid.value), np.asarray(ball_batch.value), rtol=1e-9)
-    np.testing.assert_array_equal(np.asarray(grid.hard_case), np.asarray(ball_batch.hard_case))
-    assert np.all(np.asarray(grid.converged))
+@pytest.mark.parametrize("search,iterations", [("golden", 40), ("grid", 12)])
+def test_searches_agree(prob, batch, ball_batch, search, iterations):
+    """The default secant search, the paper's golden section and the parallel grid
+    find the same lambda* on the closed-loop states (hard and interior cases)."""
+    other = _vsolve(lj.LRMPC(prob, search=search, iterations=iterations), batch)
+    np.testing.assert_allclose(np.asarray(other.u), np.asarray(ball_batch.u), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(other.value), np.asarray(ball_batch.value), rtol=1e-9)
+    np.testing.assert_array_equal(np.asarray(other.hard_case), np.asarray(ball_batch.hard_case))
+    assert np.all(np.asarray(other.converged))
+    interior = ~np.asarray(ball_batch.hard_case)
+    assert interior.any() and (~interior).any()
+    # the secant search needs far fewer J evaluations than the fixed golden section
+    if search == "golden":
+        assert np.asarray(ball_batch.iterations)[interior].mean() < 0.5 * np.asarray(other.iterations)[interior].mean()
 
 
 def test_simulate_vmap_over_keys(prob, ctrl, refs1, scen1):

@@ -92,6 +92,35 @@ def test_value_and_z_match_reference(case):
     np.testing.assert_allclose(z, z_ref, rtol=0, atol=Z_ATOL)
 
 
+@functools.lru_cache(maxsize=None)
+def _jitted_search(search):
+    return jax.jit(functools.partial(lj.rrls, search=search, full_output=True))
+
+
+@pytest.mark.parametrize("search", ["golden", "grid"])
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_other_searches_match_reference(case, search):
+    """The paper's golden-section search and the parallel grid meet the same
+    contract as the default secant search."""
+    inst, z_ref, v_ref, info = reference(case)
+    sol = _jitted_search(search)(*_args(inst))
+    assert bool(sol.converged)
+    assert abs(float(sol.value) - v_ref) <= VALUE_RTOL * abs(v_ref), (float(sol.value), v_ref)
+    np.testing.assert_allclose(np.asarray(sol.z), z_ref, rtol=0, atol=Z_ATOL)
+    assert abs(float(sol.lam) - info["lam"]) <= LAM_RTOL * info["lam"]
+
+
+def test_secant_uses_few_evaluations():
+    """On the interior-case instances the secant search stops after a handful of
+    J(lambda) evaluations (the golden section always spends its 40 + 3)."""
+    evals = []
+    for case in CASES:
+        if reference(case)[3]["lam_rel_gap"] > 1e-6:
+            evals.append(int(_jitted_search("secant")(*_args(reference(case)[0])).evaluations))
+    assert len(evals) >= 10
+    assert np.median(evals) <= 15 and max(evals) <= 40, evals
+
+
 @pytest.mark.parametrize("case", CASES, ids=IDS)
 def test_z_within_bounds(case):
     inst = reference(case)[0]

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from .. import _results as RES
 from ..problem import Problem
-from ..rrls import rrls_core
+from ..rrls import SEARCHES, rrls_core
 from ..sensitivity import linearize_core
 from .base import ControllerMixin, fallback, warm_u
 
@@ -60,9 +60,13 @@ class LRMPC(ControllerMixin):
         prob: the :class:`~lrmpc_jax.problem.Problem`.
         uncertainty: "ball" (paper, raw parameter units) or "ellipsoid" (scaled by dtheta_max).
         gamma: ball radius; default ||dtheta_max|| for "ball", 1 for "ellipsoid".
-        iterations: search iterations on log(lambda - lambda_min); default 40 for
-            "golden" (one J evaluation each), 12 for "grid" (8 evaluations each).
-        search: "golden" or "grid" (parallel candidates).
+        iterations: search iterations; default 40 for "secant" (an upper limit:
+            it stops at convergence, typically after 2-8) and "golden" (a fixed
+            count, one J evaluation each), 12 for "grid" (8 evaluations each).
+        search: "secant" (default: safeguarded secant/Illinois on the optimality
+            condition dJ/dlambda = 0), "golden" (the paper's golden-section search
+            on log(lambda - lambda_min)) or "grid" (parallel candidates); see
+            :func:`lrmpc_jax.rrls.rrls_core`.
         warm_qp: start each box QP from the previous sample's shifted solution.
 
     Examples:
@@ -77,14 +81,14 @@ class LRMPC(ControllerMixin):
     uncertainty: str = "ball"
     gamma: Optional[float] = None
     iterations: Optional[int] = None
-    search: str = "golden"
+    search: str = "secant"
     warm_qp: bool = True
 
     def __post_init__(self):
         if self.uncertainty not in _UNCERTAINTY:
             raise ValueError(f"`uncertainty` must be one of {_UNCERTAINTY}, got {self.uncertainty!r}")
-        if self.search not in ("golden", "grid"):
-            raise ValueError(f"`search` must be 'golden' or 'grid', got {self.search!r}")
+        if self.search not in SEARCHES:
+            raise ValueError(f"`search` must be one of {SEARCHES}, got {self.search!r}")
         if self.gamma is not None and not (math.isfinite(self.gamma) and self.gamma >= 0):
             raise ValueError(f"`gamma` must be a finite number >= 0, got {self.gamma!r}")
         if self.iterations is not None and (not isinstance(self.iterations, int) or self.iterations < 1):
@@ -94,7 +98,7 @@ class LRMPC(ControllerMixin):
     def n_iterations(self) -> int:
         if self.iterations is not None:
             return self.iterations
-        return 40 if self.search == "golden" else 12
+        return 12 if self.search == "grid" else 40
 
     def robust_data(self, G_theta):
         """(C, gamma) of the uncertainty set."""
