@@ -37,7 +37,7 @@ nominal (non-robust) controller; :func:`rrls_lower_level` with
 from __future__ import annotations
 
 from functools import partial
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -228,7 +228,7 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
 SEARCHES = ("secant", "golden", "grid")
 
 
-def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: int = 40, search: str = "secant",
+def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int] = 40, search: str = "secant",
               qp_maxiter=None) -> RRLSSolution:
     """Jit/vmap-friendly robust regularised least squares (no input checks).
 
@@ -247,6 +247,8 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: int = 40, se
     """
     if search not in SEARCHES:
         raise ValueError(f"`search` must be one of {SEARCHES}, got {search!r}")
+    if iterations is None:
+        iterations = 12 if search == "grid" else 40
     n = A.shape[1]
     z0 = jnp.clip(jnp.zeros(n, A.dtype) if z0 is None else z0, lo, hi)
     prep = _prepare(A, b, C, V, W, gamma)

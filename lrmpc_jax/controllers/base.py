@@ -62,12 +62,18 @@ class ControllerMixin:
         check_mpc_inputs(prob, x, u_ref, y_ref, w)
         if warm is not None and not hasattr(warm, "u") and _checks.is_concrete(warm):
             _checks.check_array("warm", warm, (prob.Np,))
-        f64 = lambda a: None if a is None else jnp.asarray(a, jnp.float64)  # noqa: E731
-        return _jit_solve(self, f64(x), f64(u_ref), f64(y_ref), f64(w), warm)
+        return _jit_solve(self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm)
 
     def init_warm(self, u_ref):
         """Initial warm-start for a closed loop (the clipped reference)."""
         return jnp.clip(u_ref, self.prob.u_min, self.prob.u_max)
+
+
+def _f64(a):
+    """``a`` as a float64 array; float64 JAX arrays pass through without a copy."""
+    if a is None or (isinstance(a, jax.Array) and a.dtype == jnp.float64):
+        return a
+    return jnp.asarray(a, jnp.float64)
 
 
 @jax.jit

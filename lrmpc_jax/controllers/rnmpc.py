@@ -402,10 +402,16 @@ class RNMPC(ControllerMixin):
             def trial(alpha):
                 return jnp.where(alpha >= 1.0, u_full, jnp.clip(s.u + alpha * d, lo, hi))
 
+            # Below the rounding level of the costs the Armijo test cannot decide
+            # (it would backtrack on noise; under vmap one such lane would make the
+            # whole batch run every halving): the full step is tried once, and the
+            # iteration stops on ``tiny`` below.
+            resolvable = dec > noise
+
             def ls_cond(a):
                 alpha, _, c = a
                 armijo = jnp.max(c) <= s.F - 1e-4 * alpha * dec + 1e-15 * jnp.abs(s.F)
-                return (~armijo) & (alpha > 2.0 ** -self.ls_maxiter)
+                return resolvable & (~armijo) & (alpha > 2.0 ** -self.ls_maxiter)
 
             def ls_body(a):
                 alpha = 0.5 * a[0]
