@@ -1,6 +1,6 @@
 """LRMPC benchmarks (issue 3, "Speed"): one JSON line per measurement on stdout.
 
-    python benchmarks/bench_lrmpc.py [--reps 7] [--quick]
+    python benchmarks/bench_lrmpc.py [--reps 7] [--quick] [--pin-core N] [--no-pinned-child]
 
 Every line has ``name, controller, implementation, n, median, min, max, unit,
 machine`` plus extras. Timings are wall-clock after compilation (warm-up calls
@@ -15,15 +15,18 @@ Measurements
                        mixed); per state the median of ``--reps`` calls; the line's
                        median/min/max are across states. Targets: median <= 0.3 ms,
                        max <= 2 ms; the paper's MATLAB: mean 10 ms, max 90 ms.
+  lrmpc_solve_pinned   the same in a child process pinned to core 0 (XLA:CPU then
+                       runs single-threaded: for these tiny kernels ~2x faster;
+                       how a real-time controller is deployed, ``taskset -c 0``)
   lrmpc_solve_public   the same through ``ctrl.solve`` (input checks + dispatch)
   lrmpc_batch100       100 solves in one ``jax.vmap`` call (target <= 15 ms)
   lrmpc_part_*         the pieces, each jitted on its own: linearisation
                        (``sensitivity.linearize_core``), the rrls preparation
                        (eigendecomposition), the lambda search, and the final QP
                        at lambda*; shares of their sum
-  lrmpc_closed_loop    144-sample ``lj.simulate`` per variant: golden vs grid
-                       search, warm_qp True vs False (time, mean J evaluations and
-                       mean final-QP iterations)
+  lrmpc_closed_loop    144-sample ``lj.simulate`` per variant: secant (default) vs
+                       golden vs grid search, warm_qp True vs False (time, mean J
+                       evaluations and mean final-QP iterations)
 """
 
 from __future__ import annotations
@@ -36,7 +39,12 @@ import platform
 import statistics
 import time
 
-import jax
+import sys
+
+if "--pin-core" in sys.argv:  # before JAX starts its CPU backend (see lrmpc_jax.bench.pin_to_core)
+    os.sched_setaffinity(0, {int(sys.argv[sys.argv.index("--pin-core") + 1])})
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -59,6 +67,7 @@ MACHINE = {
     "jax": jax.__version__,
     "backend": jax.default_backend(),
     "device": str(jax.devices()[0]),
+    "affinity": sorted(os.sched_getaffinity(0)),
 }
 
 
@@ -131,6 +140,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--reps", type=int, default=7, help="timed calls per state / per batch (default 7)")
     ap.add_argument("--quick", action="store_true", help="skip the closed-loop variant comparison")
+    ap.add_argument("--pin-core", type=int, default=None,
+                    help="pin the process to one CPU core (single-threaded XLA; the lowest latency)")
+    ap.add_argument("--no-pinned-child", action="store_true",
+                    help="do not repeat the one-solve timing in a child process pinned to core 0")
+    ap.add_argument("--latency-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     reps = args.reps
 
@@ -165,6 +179,22 @@ def main(argv=None):
          paper_matlab_mean_ms=PAPER_MEAN_MS, paper_matlab_max_ms=PAPER_MAX_MS,
          speedup_vs_paper_mean=PAPER_MEAN_MS / statistics.fmean(meds), speedup_vs_paper_max=PAPER_MAX_MS / mx)
 
+    if args.latency_only:
+        return
+    if args.pin_core is None and not args.no_pinned_child and hasattr(os, "sched_setaffinity"):
+        # the same measurement in a process pinned to one core (single-threaded XLA)
+        import subprocess
+
+        out = subprocess.run([sys.executable, os.path.abspath(__file__), "--pin-core", "0", "--latency-only",
+                              "--reps", str(reps)], capture_output=True, text=True)
+        for line in out.stdout.splitlines():
+            if line.startswith("{"):
+                rec = json.loads(line)
+                if rec["name"] in ("lrmpc_solve", "compile_lrmpc_solve"):
+                    rec["name"] += "_pinned"
+                    rec["implementation"] += " (process pinned to core 0)"
+                    print(json.dumps(rec), flush=True)
+
     Xn, Un, Yn = np.asarray(X), np.asarray(U), np.asarray(Y)
     pub = [(Xn[k], Un[k], Yn[k]) for k in range(0, n, 4)]
     meds_p, _, _ = per_state(ctrl.solve, pub, reps)
@@ -192,11 +222,11 @@ def main(argv=None):
         return G_u, y - G_nom, C, prob.V, prob.W, gamma, prob.u_min - u, prob.u_max - u
 
     data_j = jax.jit(rrls_data)
-    rr = jax.jit(lambda *a: rrls_mod.rrls_core(*a, iterations=ctrl.iterations, search=ctrl.search))
+    rr = jax.jit(lambda *a: rrls_mod.rrls_core(*a, iterations=ctrl.n_iterations, search=ctrl.search))
 
     # the batch of 100, split: vmapped linearisation and vmapped rrls_core
     vlin = jax.jit(jax.vmap(lambda x, u: linearize_core(prob, x, u)))
-    vrr = jax.jit(jax.vmap(lambda *a: rrls_mod.rrls_core(*a, iterations=ctrl.iterations, search=ctrl.search)))
+    vrr = jax.jit(jax.vmap(lambda *a: rrls_mod.rrls_core(*a, iterations=ctrl.n_iterations, search=ctrl.search)))
     Db = jax.block_until_ready(jax.jit(jax.vmap(rrls_data))(Xb, Ub, Yb))
     for f, a in ((vlin, (Xb, Ub)), (vrr, Db)):
         jax.block_until_ready(f(*a))
@@ -248,7 +278,8 @@ def main(argv=None):
         return
     th = lj.theta_real(prob)
     variants = [
-        ("golden", True, 40), ("golden", False, 40), ("grid", True, 40), ("grid", True, 12), ("grid", False, 12),
+        ("secant", True, 40), ("secant", False, 40), ("golden", True, 40), ("golden", False, 40),
+        ("grid", True, 12), ("grid", False, 12),
     ]
     for search, warm, iters in variants:
         c = lj.LRMPC(prob, search=search, warm_qp=warm, iterations=iters)
@@ -264,8 +295,8 @@ def main(argv=None):
         it, hc = np.asarray(info.iterations), np.asarray(info.hard_case)
         emit("lrmpc_closed_loop", ts, implementation=f"lj.simulate, search={search}, warm_qp={warm}",
              search=search, warm_qp=warm, iterations_option=iters, steps=STEPS, first_call_s=t_c,
-             note="the default variant (golden, warm_qp) was compiled by compile_lrmpc_simulate"
-             if (search, warm, iters) == ("golden", True, 40) else "",
+             note="the default variant (secant, warm_qp) was compiled by compile_lrmpc_simulate"
+             if (search, warm, iters) == ("secant", True, 40) else "",
              per_sample_ms=statistics.median(ts) / STEPS,
              mean_J_evaluations=float(jnp.mean(info.iterations)),
              mean_J_evaluations_interior=float(it[~hc].mean()) if (~hc).any() else None,

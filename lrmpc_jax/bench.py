@@ -91,15 +91,36 @@ TARGETS = {("per_sample", "LRMPC"): 50.0, ("per_sample", "NMPC"): 20.0, ("per_sa
 
 
 @functools.lru_cache(maxsize=1)
+def pin_to_core(core: int) -> None:
+    """Pin this process to one CPU core, before JAX starts its CPU backend.
+
+    XLA:CPU sizes its thread pool by the cores the process may use. For the
+    small, latency-bound solves of MPC (hundreds of tiny kernels per solve) a
+    single-threaded, pinned process is about 2x faster than the default one, as a
+    real-time controller would be deployed (``taskset -c 0``); large vmapped
+    batches, on the other hand, profit from the second core. The benchmarks
+    report which setting produced each number (``machine.affinity``).
+    """
+    from jax._src import xla_bridge
+
+    if xla_bridge._backends:  # pragma: no cover - the caller used JAX already
+        raise RuntimeError("pin_to_core must be called before JAX initialises its backend")
+    os.sched_setaffinity(0, {int(core)})
+
+
 def machine_info() -> Dict[str, Any]:
     """Where the numbers come from."""
     import scipy
 
     dev = jax.devices()[0]
+    try:
+        affinity = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        affinity = None
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
-            "numpy": np.__version__, "scipy": scipy.__version__, "backend": jax.default_backend(),
-            "device": str(dev), "n_devices": len(jax.devices())}
+            "cpu_count": os.cpu_count(), "affinity": affinity, "python": platform.python_version(),
+            "jax": jax.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+            "backend": jax.default_backend(), "device": str(dev), "n_devices": len(jax.devices())}
 
 
 def loadavg() -> List[float]:
@@ -906,6 +927,8 @@ def build_parser(prog="bench_suite.py"):
     ap.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     ap.add_argument("--mc-chunk", type=int, default=None, help="chunk_size for the Monte-Carlo scaling sizes above it")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--pin-core", type=int, default=None,
+                    help="pin the process to this CPU core (single-threaded XLA: lowest per-solve latency)")
     ap.add_argument("--mc-worker", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--repeats", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--chunk", type=int, default=None, help=argparse.SUPPRESS)
@@ -914,6 +937,8 @@ def build_parser(prog="bench_suite.py"):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.pin_core is not None:
+        pin_to_core(args.pin_core)
     if args.mc_worker is not None:
         print(json.dumps(_plain(mc_worker(args.mc_worker, args.repeats, args.chunk, args.seed))), flush=True)
         return 0

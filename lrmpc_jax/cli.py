@@ -132,8 +132,10 @@ def _cmd_montecarlo(args):
 def _cmd_bench(args):
     import os
 
-    from .bench import markdown, parse_only, run_suite
+    from .bench import markdown, parse_only, pin_to_core, run_suite
 
+    if args.pin_core is not None:
+        pin_to_core(args.pin_core)
     try:
         parse_only(args.only)
     except ValueError as e:
@@ -191,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "scaling_ntheta, scaling_mc) and/or controllers (NMPC, RNMPC, LRMPC)")
     b.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument("--pin-core", type=int, default=None,
+                   help="pin the process to this CPU core first (single-threaded XLA: lowest per-solve latency)")
     b.set_defaults(func=_cmd_bench)
     m = sub.add_parser("montecarlo", help="Monte-Carlo closed loops (one vmapped call per controller)")
     m.add_argument("--controllers", default="nmpc,lrmpc", help=f"comma list from {', '.join(_CTRL_CHOICES)}")

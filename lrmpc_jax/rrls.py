@@ -12,9 +12,20 @@ lambda_min = sigma_1 = ||M||_2 and q_i = W C v_i::
     lambda*   = argmin_{lambda > lambda_min} J(lambda),   value = J(lambda*)
 
 J is convex in lambda (it is the partial minimum of a jointly convex
-matrix-fractional function), hence unimodal in t = log(lambda - lambda_min),
-where the golden-section search runs. The eigendecomposition of M is done once
-per call; each trial lambda then costs one small box QP.
+matrix-fractional function), hence unimodal in t = log(lambda - lambda_min).
+The eigendecomposition of M is done once per call; each trial lambda then
+costs one small box QP. Three searches find lambda*:
+
+* ``"secant"`` (default): the envelope theorem gives the derivative for free,
+  dJ/dlambda = gamma^2 - |mu|^2/4 with mu the QP's penalty multipliers, so
+  lambda* is the root of psi = 1/|mu| - 1/(2 gamma) (increasing, nearly affine:
+  the Moré-Sorensen form of the trust-region secular equation), found by a
+  bracketed Illinois secant in a ``while_loop``: 2-8 QPs on the paper's problem
+  (a vmapped batch runs its largest count; hard-case lanes none);
+* ``"golden"``: the paper's golden-section search on t, a fixed 40 steps;
+* ``"grid"``: 8 candidates per round, vmapped.
+
+All three agree to the tests' tolerances (tests/test_rrls.py, test_lrmpc.py).
 
 The hard case (SPEC note iv). On the paper's problem lambda* is usually
 lambda_min itself: the term (q_1^T (A z - b))^2 / (lambda - sigma_1) forces
