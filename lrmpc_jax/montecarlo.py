@@ -21,6 +21,10 @@ from .references import case1_references
 from .simulate import _as_sequence, simulate_core
 
 
+#: runs per jitted call above which ``chunk_size="auto"`` splits a study
+AUTO_CHUNK = 1000
+
+
 class MonteCarloResult(NamedTuple):
     """Batched closed loops: the :class:`~lrmpc_jax.simulate.Trajectory` fields with a
     leading run axis, plus the plant draws and per-run summaries.
@@ -77,6 +81,24 @@ def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fa
 _run_batch_jit = jax.jit(_run_batch, static_argnames=("steps", "light", "fallback"))
 
 
+_REF_CACHE: "dict" = {}
+
+
+def _case1_cached(prob, steps: int):
+    """case1_references(prob, steps), memoised on the problem's concrete data
+    (computing them takes ~0.1 s, a tenth of a 100-run LRMPC study)."""
+    leaves, treedef = jax.tree_util.tree_flatten(prob)
+    try:
+        key = (treedef, steps) + tuple(np.asarray(v).tobytes() for v in leaves)
+    except Exception:  # tracers: no caching
+        return case1_references(prob, steps)
+    if key not in _REF_CACHE:
+        if len(_REF_CACHE) >= 16:
+            _REF_CACHE.pop(next(iter(_REF_CACHE)))
+        _REF_CACHE[key] = case1_references(prob, steps)
+    return _REF_CACHE[key]
+
+
 def _mesh():
     devs = jax.devices()
     return Mesh(np.array(devs), ("runs",)) if len(devs) > 1 else None
@@ -84,7 +106,7 @@ def _mesh():
 
 def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs: int = 100, spread: float = 0.3,
                 thetas=None, *, x0=None, u_ref=None, y_ref=None, steps: int = 144, light=None,
-                noise_std=0.1, fallback: str = "nonfinite", chunk_size: Optional[int] = None):
+                noise_std=0.1, fallback: str = "nonfinite", chunk_size: Union[int, str, None] = "auto"):
     """Run ``n_runs`` closed loops in one jitted, vmapped call.
 
     Args:
@@ -97,8 +119,11 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         x0, u_ref, y_ref: initial state and references (defaults: ``prob.x0`` and
             the case-1 references of :func:`~lrmpc_jax.references.case1_references`).
         steps, light, noise_std, fallback: as in :func:`~lrmpc_jax.simulate.simulate`.
-        chunk_size: optional number of runs per jitted call (bounds memory for very
-            large batches; every chunk has the same shape, so it compiles once).
+        chunk_size: number of runs per jitted call: ``"auto"`` (default) runs up to
+            1000 runs in one call and larger studies in chunks of 1000 (bounded
+            memory: a 10 000-run LRMPC study peaks at ~1.2 GB chunked against
+            ~3.7 GB in one call, and runs faster); ``None`` forces one call; an
+            integer sets the chunk. Every chunk has the same shape, so it compiles once.
 
     Returns:
         :class:`MonteCarloResult` (or a list/dict of them).
@@ -139,7 +164,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
     n = thetas.shape[0]
     keys = noise_keys(key, n)
     if u_ref is None and y_ref is None:
-        ref = case1_references(prob, steps)
+        ref = _case1_cached(prob, steps)
         u_ref, y_ref = ref.u_ref, ref.y_ref
     elif u_ref is None or y_ref is None:
         raise ValueError("give both `u_ref` and `y_ref`, or neither (case-1 references)")
@@ -152,7 +177,16 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
     noise_std = jnp.asarray(noise_std, jnp.float64)
 
     mesh = _mesh()
-    chunk = n if chunk_size is None else int(chunk_size)
+    if isinstance(chunk_size, str):
+        if chunk_size != "auto":
+            raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
+        chunk = n if n <= AUTO_CHUNK else AUTO_CHUNK
+    elif chunk_size is None:
+        chunk = n
+    else:
+        if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+            raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
+        chunk = int(chunk_size)
     if mesh is not None:
         nd = mesh.devices.size
         chunk = -(-chunk // nd) * nd  # a multiple of the device count

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import importlib
 import textwrap
 
 import jax
@@ -79,6 +80,16 @@ def test_explicit_thetas_and_chunking(setup):
     b = lj.monte_carlo(ctrls["NMPC"], key, thetas=th, steps=STEPS, u_ref=ref.u_ref, y_ref=ref.y_ref, chunk_size=2)
     np.testing.assert_allclose(a.x, b.x, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(a.theta, th)
+    # chunk_size="auto" (the default) splits studies above AUTO_CHUNK runs; same results
+    mc_mod = importlib.import_module("lrmpc_jax.montecarlo")
+    old = mc_mod.AUTO_CHUNK
+    try:
+        mc_mod.AUTO_CHUNK = 2
+        c = lj.monte_carlo(ctrls["NMPC"], key, thetas=th, steps=STEPS, u_ref=ref.u_ref, y_ref=ref.y_ref)
+    finally:
+        mc_mod.AUTO_CHUNK = old
+    np.testing.assert_allclose(a.x, c.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(a.failures), np.asarray(c.failures))
 
 
 def test_bad_input(setup):
@@ -95,6 +106,9 @@ def test_bad_input(setup):
         lj.monte_carlo(c, k, n_runs=2, steps=0)
     with pytest.raises(ValueError, match="u_ref"):
         lj.monte_carlo(c, k, n_runs=2, steps=2, u_ref=0.7)
+    for bad in ("big", 0, 1.5):
+        with pytest.raises(ValueError, match="chunk_size"):
+            lj.monte_carlo(c, k, n_runs=2, steps=2, chunk_size=bad)
 
 
 SHARD_SCRIPT = textwrap.dedent(
