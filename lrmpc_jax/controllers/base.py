@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _checks
 from ..sensitivity import check_mpc_inputs
@@ -70,10 +71,14 @@ class ControllerMixin:
 
 
 def _f64(a):
-    """``a`` as a float64 array; float64 JAX arrays pass through without a copy."""
+    """``a`` as a float64 array: float64 JAX arrays pass through without a copy,
+    anything else becomes a NumPy array (``jit`` transfers it faster than
+    ``jnp.asarray`` would)."""
     if a is None or (isinstance(a, jax.Array) and a.dtype == jnp.float64):
         return a
-    return jnp.asarray(a, jnp.float64)
+    if isinstance(a, jax.core.Tracer):
+        return jnp.asarray(a, jnp.float64)
+    return np.asarray(a, np.float64)
 
 
 @jax.jit
