@@ -144,24 +144,15 @@ def _lower_level(prep, lo, hi, t, z0, maxiter):
     return qp, J, lam
 
 
-class SecantResult(NamedTuple):
-    """Result of :func:`_secant_search` (the fields :class:`GoldenResult` has, for the caller)."""
-
-    x: jax.Array
-    f: jax.Array
-    lower: jax.Array
-    upper: jax.Array
-    at_lower: jax.Array
-    at_upper: jax.Array
-    evaluations: jax.Array
-
-
 def _mu_norm(prep, qp):
     return jnp.sqrt(jnp.sum(jnp.where(prep.keep, qp.mu, 0.0) ** 2))
 
 
 def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxiter, qp_maxiter, rtol=1e-12):
     """Root of psi(g) = 1/|mu(g)| - 1/(2 gamma) on [g_lo, g_hi], g = lambda - lambda_min.
+
+    Returns a :class:`~lrmpc_jax.linesearch.GoldenResult` in t = log(g / scale)
+    (``f`` is not computed: NaN).
 
     By the envelope theorem dJ/dlambda = gamma^2 - |mu|^2/4, so psi has the sign of
     dJ/dlambda and is increasing (J is convex in lambda); its root is lambda*.
@@ -176,10 +167,9 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
     inv2g = 0.5 / jnp.sqrt(prep.gamma2)
 
     def psi_at(g, z_prev):
-        t = jnp.log(g / prep.scale)
-        qp, J, _ = _lower_level(prep, lo, hi, t, z_prev, qp_maxiter)
+        qp, _, _ = _lower_level(prep, lo, hi, jnp.log(g / prep.scale), z_prev, qp_maxiter)
         m = _mu_norm(prep, qp)
-        return 1.0 / jnp.maximum(m, jnp.finfo(m.dtype).tiny) - inv2g, J, lax.stop_gradient(qp.z)
+        return 1.0 / jnp.maximum(m, jnp.finfo(m.dtype).tiny) - inv2g, lax.stop_gradient(qp.z)
 
     class S(NamedTuple):
         a: jax.Array
@@ -190,7 +180,7 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
         side: jax.Array  # +1: the last two updates moved b, -1: moved a (Illinois)
         z: jax.Array
         best: jax.Array
-        best_J: jax.Array
+        best_abs_psi: jax.Array
         it: jax.Array
         done: jax.Array
 
@@ -205,7 +195,7 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
         # is not strictly inside the bracket (rounding)
         mid = jnp.where(s.b > 1e3 * s.a, geo, 0.5 * (s.a + s.b))
         c = jnp.where(s.have_b, jnp.where(ok, sec, mid), s.b)
-        fc, Jc, zc = psi_at(c, s.z)
+        fc, zc = psi_at(c, s.z)
         fc = jnp.where(jnp.isnan(fc), jnp.inf, fc)
         first = ~s.have_b
         right = fc >= 0  # root in [a, c]
@@ -217,12 +207,13 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
         b = jnp.where(first | right, c, s.b)
         fb = jnp.where(first, fc, jnp.where(right, fc, fb_keep))
         side = jnp.where(first, 0, jnp.where(right, 1, -1)).astype(jnp.int32)
-        better = jnp.abs(fc) <= jnp.abs(s.best_J)  # (best_J holds |psi| of best)
-        best = jnp.where(better | first, c, s.best)
-        best_J = jnp.where(better | first, jnp.abs(fc), s.best_J)
+        better = first | (jnp.abs(fc) <= s.best_abs_psi)
+        best = jnp.where(better, c, s.best)
+        best_abs_psi = jnp.where(better, jnp.abs(fc), s.best_abs_psi)
         conv = (jnp.abs(fc) <= rtol * inv2g) | ((b - a) <= rtol * b)
-        return S(a, fa, b, fb, jnp.asarray(True), side, zc, best, best_J, s.it + 1,
-                 conv & ~first | (first & (fc < 0)))
+        # after the first evaluation (psi at g_hi) stop only if psi(g_hi) < 0 (at_upper)
+        return S(a, fa, b, fb, jnp.asarray(True), side, zc, best, best_abs_psi, s.it + 1,
+                 jnp.where(first, fc < 0, conv))
 
     s0 = S(g_lo, psi_lo, g_hi, jnp.asarray(jnp.inf, g_lo.dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32),
            z_lo, g_lo, jnp.asarray(jnp.inf, g_lo.dtype), jnp.asarray(0, jnp.int32), start_done)
@@ -232,7 +223,7 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
     at_upper = s.have_b & (s.fb < 0) & (s.b >= g_hi)
     x = jnp.where(at_upper, s.b, s.best)
     t = jnp.log(x / prep.scale)
-    return SecantResult(t, jnp.asarray(jnp.nan, g_lo.dtype), jnp.log(s.a / prep.scale), jnp.log(s.b / prep.scale),
+    return GoldenResult(t, jnp.asarray(jnp.nan, g_lo.dtype), jnp.log(s.a / prep.scale), jnp.log(s.b / prep.scale),
                         jnp.asarray(False), at_upper, s.it.astype(jnp.int32))
 
 
