@@ -103,7 +103,7 @@ def pin_to_core(core: int) -> None:
     """
     from jax._src import xla_bridge
 
-    if xla_bridge._backends:  # pragma: no cover - the caller used JAX already
+    if xla_bridge._backends:  # the caller used JAX already: the pool is sized
         raise RuntimeError("pin_to_core must be called before JAX initialises its backend")
     os.sched_setaffinity(0, {int(core)})
 
