@@ -81,17 +81,16 @@ def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fa
 _run_batch_jit = jax.jit(_run_batch, static_argnames=("steps", "light", "fallback"))
 
 
-_REF_CACHE: "dict" = {}
+_REF_CACHE: dict = {}
 
 
 def _case1_cached(prob, steps: int):
     """case1_references(prob, steps), memoised on the problem's concrete data
     (computing them takes ~0.1 s, a tenth of a 100-run LRMPC study)."""
     leaves, treedef = jax.tree_util.tree_flatten(prob)
-    try:
-        key = (treedef, steps) + tuple(np.asarray(v).tobytes() for v in leaves)
-    except Exception:  # tracers: no caching
+    if not _checks.is_concrete(leaves):  # traced problem data: no caching
         return case1_references(prob, steps)
+    key = (treedef, steps) + tuple(np.asarray(v).tobytes() for v in leaves)
     if key not in _REF_CACHE:
         if len(_REF_CACHE) >= 16:
             _REF_CACHE.pop(next(iter(_REF_CACHE)))

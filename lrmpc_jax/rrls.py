@@ -144,8 +144,13 @@ def _lower_level(prep, lo, hi, t, z0, maxiter):
     return qp, J, lam
 
 
+def _mu_sq(prep, qp):
+    """|mu|^2 over the kept directions; dJ/dlambda = gamma^2 - |mu|^2 / 4 (envelope theorem)."""
+    return jnp.sum(jnp.where(prep.keep, qp.mu, 0.0) ** 2)
+
+
 def _mu_norm(prep, qp):
-    return jnp.sqrt(jnp.sum(jnp.where(prep.keep, qp.mu, 0.0) ** 2))
+    return jnp.sqrt(_mu_sq(prep, qp))
 
 
 def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxiter, qp_maxiter, rtol=1e-12):
@@ -177,7 +182,7 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
         b: jax.Array
         fb: jax.Array
         have_b: jax.Array
-        side: jax.Array  # +1: the last two updates moved b, -1: moved a (Illinois)
+        side: jax.Array  # +1: the last update moved b (kept a), -1: moved a (Illinois)
         z: jax.Array
         best: jax.Array
         best_abs_psi: jax.Array
@@ -261,7 +266,7 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     # dJ/dlambda = gamma^2 - sum_i (q_i^T r)^2/(lambda - sigma_i)^2 = gamma^2 - |mu|^2/4,
     # and J is convex, so dJ/dlambda >= 0 at lambda_min^+ means lambda* = lambda_min^+.
     qp_lo, J_lo, lam_lo = _lower_level(prep, lo, hi, t_lo, z0, qp_maxiter)
-    slope_lo = prep.gamma2 - 0.25 * jnp.sum(jnp.where(prep.keep, qp_lo.mu, 0.0) ** 2)
+    slope_lo = prep.gamma2 - 0.25 * _mu_sq(prep, qp_lo)
     degenerate = ~jnp.any(prep.keep)
     skip = (slope_lo >= 0.0) | degenerate
     z_lo = lax.stop_gradient(qp_lo.z)
@@ -316,7 +321,7 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     def interior():
         def dJ_dt(t):
             qp_t, _, _ = _lower_level(prep, lo, hi, t, z_lo, qp_maxiter)
-            return (prep.gamma2 - 0.25 * jnp.sum(jnp.where(prep.keep, qp_t.mu, 0.0) ** 2)) * prep.scale * jnp.exp(t)
+            return (prep.gamma2 - 0.25 * _mu_sq(prep, qp_t)) * prep.scale * jnp.exp(t)
 
         d1, d2 = jax.jvp(dJ_dt, (t_star,), (jnp.ones_like(t_star),))
         d2 = lax.stop_gradient(d2)
