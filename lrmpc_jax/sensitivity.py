@@ -80,13 +80,25 @@ def sample_jacobians(prob, x, u_seq, w=None, theta=None, *, wrt_theta=True):
         ys [Np] outputs, xs [Np, nx] states, A [Np, nx, nx] = dg/dx,
         B [Np, nx] = dg/du, T [Np, nx, ntheta] = dg/dtheta.
     """
+    theta = prob.theta_nom if theta is None else theta
+    w = prob.w if w is None else w
+    xs, xsub = substep_states(prob.model, x, u_seq, w, theta, prob.Td, prob.n_sub)
+    A, B, T = jacobians_along(prob, xsub, u_seq, w, theta, wrt_theta=wrt_theta)
+    return jax.vmap(prob.model.output)(xs), xs, A, B, T
+
+
+def jacobians_along(prob, xsub, u_seq, w=None, theta=None, *, wrt_theta=True):
+    """The one-sample Jacobians (A, B, T) of :func:`sample_jacobians` along a
+    recorded rollout ``xsub`` [Np, n_sub, nx] (from :func:`substep_states`).
+
+    Lets an iterative solver that has already rolled out at u (e.g. in its line
+    search) linearise there without integrating again.
+    """
     model = prob.model
     theta = prob.theta_nom if theta is None else theta
     w = prob.w if w is None else w
     nx, nth = model.nx, theta.shape[0]
     Np = u_seq.shape[0]
-    xs, xsub = substep_states(model, x, u_seq, w, theta, prob.Td, prob.n_sub)
-    ys = jax.vmap(model.output)(xs)
 
     def step_jac(xj, uj):
         def g(v):
@@ -97,14 +109,14 @@ def sample_jacobians(prob, x, u_seq, w=None, theta=None, *, wrt_theta=True):
         J = jax.jacfwd(g)(v0)
         return J[:, :nx], J[:, nx:]
 
-    # substep-major layout [n_sub, Np, ...] for the composition scan
+    # substep-major layout [n_sub, Np, ...] for the composition
     X = jnp.swapaxes(xsub, 0, 1)
     Uv = jnp.broadcast_to(u_seq[None, :], (prob.n_sub, Np))
     Phi, Psi = jax.vmap(jax.vmap(step_jac))(X, Uv)
     S = _compose(Phi, Psi)
     A, B = S[:, :, :nx], S[:, :, nx]
     T = S[:, :, nx + 1:] if wrt_theta else jnp.zeros((Np, nx, nth), S.dtype)
-    return ys, xs, A, B, T
+    return A, B, T
 
 
 def chain_sensitivities(prob, xs, A, B, T):

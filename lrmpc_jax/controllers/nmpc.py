@@ -22,7 +22,7 @@ from .. import _results as RES
 from ..integrate import predict
 from ..problem import Problem
 from ..qp import solve_box_qp_core
-from ..sensitivity import chain_sensitivities, sample_jacobians
+from ..sensitivity import chain_sensitivities, jacobians_along, substep_states
 from ..implicit import implicit_box_argmin
 from .base import ControllerMixin, fallback, warm_u
 
@@ -49,11 +49,16 @@ def tracking_cost(prob, x, u, u_ref, y_ref, w, theta=None):
     return e @ prob.V @ e + r @ prob.W @ r
 
 
-def gauss_newton_sqp(prob, cost_and_model, x, u0, *, maxiter, tol):
+def gauss_newton_sqp(prob, evaluate, model, x, u0, *, maxiter, tol):
     """Generic Gauss-Newton SQP on a box, shared by NMPC (and usable by others).
 
-    ``cost_and_model(u) -> (cost, g, H)``: true cost, its gradient and a PSD
-    Gauss-Newton Hessian at u.
+    ``evaluate(u) -> (cost, aux)``: the true cost at u and whatever the rollout
+    behind it produced (a pytree, e.g. the recorded substep states);
+    ``model(u, aux) -> (g, H)``: the cost gradient and a PSD Gauss-Newton
+    Hessian at u, from that aux. The line search's accepted trial point is the
+    next iterate, so its aux is carried over and each iteration integrates the
+    model only in the line search (one rollout per iteration when the full step
+    is accepted, the usual case).
     """
     lo, hi = prob.u_min, prob.u_max
     Np = prob.Np
@@ -61,17 +66,16 @@ def gauss_newton_sqp(prob, cost_and_model, x, u0, *, maxiter, tol):
     class S(NamedTuple):
         u: jax.Array
         cost: jax.Array
+        aux: object
         it: jax.Array
         qp_it: jax.Array
         done: jax.Array
         kkt: jax.Array
         ls_failed: jax.Array
 
-    def cost_only(u):
-        return cost_and_model(u, False)[0]
-
     def body(s):
-        c, g, H = cost_and_model(s.u, True)
+        c = s.cost
+        g, H = model(s.u, s.aux)
         kkt = jnp.max(jnp.abs(s.u - jnp.clip(s.u - g, lo, hi)))
         qp = solve_box_qp_core(H, g, lo - s.u, hi - s.u, z0=jnp.zeros(Np))
         d = qp.z
@@ -84,25 +88,28 @@ def gauss_newton_sqp(prob, cost_and_model, x, u0, *, maxiter, tol):
         # close), and the iteration stops.
         resolvable = -slope > 1e-12 * (1.0 + jnp.abs(c))
 
+        def trial(alpha):
+            u_t = jnp.clip(s.u + alpha * d, lo, hi)
+            return (alpha, u_t) + evaluate(u_t)
+
         def ls_cond(a):
-            alpha, c_new = a
+            alpha, _, c_new, _ = a
             return resolvable & (c_new > c + 1e-4 * alpha * slope + 1e-15 * jnp.abs(c)) & (alpha > 1e-6)
 
         def ls_body(a):
-            alpha, _ = a
-            alpha = 0.5 * alpha
-            return alpha, cost_only(s.u + alpha * d)
+            return trial(0.5 * a[0])
 
-        alpha, c_new = lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0), cost_only(s.u + d)))
+        alpha, u_t, c_new, aux_t = lax.while_loop(ls_cond, ls_body, trial(jnp.asarray(1.0)))
         accept = (c_new <= c + 1e-15 * jnp.abs(c) + 1e-300) | ~resolvable
-        step = jnp.where(accept, alpha, 0.0) * d
-        u_new = jnp.clip(s.u + step, lo, hi)
+        u_new = jnp.where(accept, u_t, s.u)
+        aux_new = jax.tree_util.tree_map(lambda a_, b_: jnp.where(accept, a_, b_), aux_t, s.aux)
         small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(s.u)))
         done = small | ~resolvable | (kkt <= tol * (1.0 + jnp.abs(g).max())) | ~accept
-        return S(u_new, jnp.where(accept, c_new, c), s.it + 1, s.qp_it + qp.iterations, done, kkt,
+        return S(u_new, jnp.where(accept, c_new, c), aux_new, s.it + 1, s.qp_it + qp.iterations, done, kkt,
                  (~accept) & ~small)
 
-    s0 = S(u0, cost_only(u0), jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False),
+    c0, aux0 = evaluate(u0)
+    s0 = S(u0, c0, aux0, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False),
            jnp.asarray(jnp.inf), jnp.asarray(False))
     s = lax.while_loop(lambda s: (~s.done) & (s.it < maxiter), body, s0)
     return s
@@ -144,22 +151,26 @@ class NMPC(ControllerMixin):
 
     def _solve_nograd(self, prob, x, u_ref, y_ref, w, theta, *, warm):
         V, W = prob.V, prob.W
+        w = prob.w if w is None else w
 
-        def cost_and_model(u, need_model):
-            if not need_model:
-                return (tracking_cost(prob, x, u, u_ref, y_ref, w, theta),)
+        def evaluate(u):
+            xs, xsub = substep_states(prob.model, x, u, w, theta, prob.Td, prob.n_sub)
+            r = jax.vmap(prob.model.output)(xs) - y_ref
+            e = u - u_ref
+            return e @ V @ e + r @ W @ r, (xs, xsub)
 
-            Y, xs, A, B, T = sample_jacobians(prob, x, u, w, theta, wrt_theta=False)
+        def model(u, aux):
+            xs, xsub = aux
+            A, B, T = jacobians_along(prob, xsub, u, w, theta, wrt_theta=False)
             J, _ = chain_sensitivities(prob, xs, A, B, T)
-            e, r = u - u_ref, Y - y_ref
-            c = e @ V @ e + r @ W @ r
+            e, r = u - u_ref, jax.vmap(prob.model.output)(xs) - y_ref
             g = 2.0 * (V @ e + J.T @ (W @ r))
             H = 2.0 * (V + J.T @ W @ J)
             H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / prob.Np * jnp.eye(prob.Np)
-            return c, g, H
+            return g, H
 
         u0 = warm_u(warm, u_ref, prob.u_min, prob.u_max)
-        s = gauss_newton_sqp(prob, cost_and_model, x, u0, maxiter=self.maxiter, tol=self.tol)
+        s = gauss_newton_sqp(prob, evaluate, model, x, u0, maxiter=self.maxiter, tol=self.tol)
         ok = jnp.all(jnp.isfinite(s.u)) & jnp.isfinite(s.cost)
         u = fallback(ok, s.u, u_ref, prob.u_min, prob.u_max)
         status = jnp.where(~ok, RES.NONFINITE,
