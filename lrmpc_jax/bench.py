@@ -645,7 +645,7 @@ def _aot_compile_mc(ctrl, key, n):
         args = (ctrl, jnp.asarray(prob.x0, jnp.float64), ref.u_ref, ref.y_ref, draw_parameters(prob, key, n),
                 noise_keys(key, n), jnp.asarray(0.1, jnp.float64))
         t0 = time.perf_counter()
-        _run_batch_jit.lower(*args, STEPS, None, "nonfinite").compile()
+        _run_batch_jit.lower(*args, STEPS, None, "nonfinite", jnp.asarray(0.0, jnp.float64)).compile()
         return time.perf_counter() - t0
     except Exception:  # pragma: no cover - a changed internal signature: fall back to first-call timing
         return None

@@ -27,6 +27,10 @@ PAPER_TABLE4 = {"NMPC": (-0.07, 0.219), "LRMPC": (-0.05, 0.014)}  # mean, std of
 PAPER_LIGHT = {"NMPC": 0.8, "LRMPC": 0.3, "RNMPC": "smallest"}  # steady tracking error
 
 
+#: integral gain K_I (1/day) of the beyond-the-paper offset-free runs (``lj.simulate(integral_gain=...)``)
+INTEGRAL_GAIN = 10.0
+
+
 def _controllers(prob, quick: bool):
     import lrmpc_jax as lj
 
@@ -89,8 +93,9 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                             "theta_real": np.asarray(theta_real).tolist(),
                             "case1_D_ref": [list(p) for p in lj.CASE1_D_REF],
                             "controllers": list(ctrls), "machine": _machine()}}
+    summary["settings"]["integral_gain_beyond_paper"] = INTEGRAL_GAIN
     tasks = ["scenario 1: setpoint tracking", "scenario 2: computation time", "scenario 3: Monte-Carlo",
-             "scenario 4: light disturbance", "figures"]
+             "scenario 4: light disturbance", "beyond the paper: integral action", "figures"]
     bar = tqdm(total=len(tasks) * len(ctrls), disable=not progress, desc="reproduce", unit="run")
     t_start = time.perf_counter()
 
@@ -176,8 +181,39 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                                                  "mean |e| t>0.5 d (theta_real)", "mean |e| (theta_nom)",
                                                  "paper steady error"], rows_l)
 
-    # ---------------- figures
+    # ---------------- beyond the paper (its section 7): offset-free integral action on scenarios 1 and 4
+    # (integral_gain is a traced argument: these runs reuse the compiled closed loops above)
     bar.set_description(tasks[4])
+    s5, s5_tr, rows_i = {}, {}, []
+    for name, c in ctrls.items():
+        tr1 = jax.device_get(lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=steps, theta_plant=theta_real,
+                                         key=jax.random.fold_in(key, 11), noise_std=0.1,
+                                         integral_gain=INTEGRAL_GAIN))
+        tr4 = jax.device_get(lj.simulate(c, prob.x0, D_e, 25.0, steps=steps, theta_plant=theta_real,
+                                         light=lj.day_night_light, key=jax.random.fold_in(key, 44), noise_std=0.1,
+                                         integral_gain=INTEGRAL_GAIN))
+        s5_tr[name] = tr4
+        e1, e4 = np.asarray(tr1.error), np.asarray(tr4.error)
+        half = steps // 2
+        s5[name] = {"scenario1_mean_abs_error": float(np.mean(np.abs(e1))),
+                    "scenario1_mean_abs_error_without": summary["scenario1"][name]["mean_abs_error"],
+                    "light_mean_abs_error_second_half": float(np.mean(np.abs(e4[half:]))),
+                    "light_mean_error_second_half": float(np.mean(e4[half:])),
+                    "light_mean_abs_error_second_half_without": s4[name]["theta_real"]["steady_error_second_half"],
+                    "failed_solves": int(np.sum(~np.asarray(tr1.info.converged)) + np.sum(~np.asarray(tr4.info.converged)))}
+        v = s5[name]
+        rows_i.append([name, v["scenario1_mean_abs_error_without"], v["scenario1_mean_abs_error"],
+                       v["light_mean_abs_error_second_half_without"], v["light_mean_abs_error_second_half"],
+                       v["failed_solves"]])
+        bar.update()
+    summary["beyond_paper_integral_action"] = s5
+    ti = _write_table(out, "offset_free_integral_action",
+                      ["controller", "scenario 1 mean |e|", f"scenario 1, K_I = {INTEGRAL_GAIN:g}",
+                       "light, mean |e| t>0.5 d", f"light, K_I = {INTEGRAL_GAIN:g}", "failed solves (with K_I)"],
+                      rows_i)
+
+    # ---------------- figures
+    bar.set_description(tasks[5])
     colors = {"NMPC": "tab:red", "RNMPC": "tab:green", "LRMPC": "tab:blue"}
     t = np.asarray(s1["NMPC"].t)
     figs = {}
@@ -235,6 +271,16 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     ax.set(xlabel="t [d]", ylabel="D [1/d]", title="Fig. 7: light disturbance, D")
     ax.legend()
     save(fig, "fig7_light_D.png")
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for name in ctrls:
+        ax.plot(t[1:], np.asarray(s4_tr[name].x[1:, 0]), color=colors.get(name), ls=":", lw=1)
+        ax.plot(t[1:], np.asarray(s5_tr[name].x[1:, 0]), color=colors.get(name), label=f"{name} + integral action")
+    ax.axhline(25.0, color="k", ls="--", label="X_ref")
+    ax.set(xlabel="t [d]", ylabel="X", title=f"Beyond the paper: light disturbance with integral action "
+                                              f"(K_I = {INTEGRAL_GAIN:g}/d; dotted: without)")
+    ax.legend(fontsize=8)
+    save(fig, "fig8_integral_action_X.png")
     bar.update(len(ctrls))
     bar.close()
 
@@ -247,7 +293,8 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                              [[n, v["mean_abs_error"], v["mean_error"], v["failed_solves"]]
                               for n, v in summary["scenario1"].items()])
               + "\n\n## Table III (per-sample time)\n\n" + t3 + "\n\n## Table IV (Monte-Carlo)\n\n" + t4
-              + "\n\n## Light disturbance\n\n" + tl + "\n")
+              + "\n\n## Light disturbance\n\n" + tl
+              + f"\n\n## Beyond the paper: offset-free integral action (K_I = {INTEGRAL_GAIN:g} 1/d)\n\n" + ti + "\n")
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write(report)
     return summary

@@ -13,6 +13,17 @@ its solve is non-finite (see :mod:`lrmpc_jax.controllers.base`); with
 ``fallback="unconverged"`` the simulator also applies u_ref[k] whenever the
 solve did not converge. ``traj.info`` carries every per-sample solution so
 failures are counted, never hidden.
+
+Offset-free tracking (the paper's section 7 proposal, SPEC section 7): with
+``integral_gain = K_I > 0`` an outer integral action shifts the output
+reference the controller sees by ``K_I * z_k``, where
+``z_k = z_{k-1} + Ts (y_ref[k-1] - y_k)`` integrates the measured tracking error.
+Plant-model mismatch leaves every controller here with a steady offset (its
+predictions use theta_nom, and the ``||u - u_ref||_V`` term pulls the input to the
+nominal equilibrium); the integrator keeps moving the setpoint until the measured
+error averages zero. Anti-windup by conditional integration: ``z`` is frozen while
+the previously applied input sits at a bound. ``K_I = 0`` (default) is the paper's
+loop, bit for bit.
 """
 
 from __future__ import annotations
@@ -42,6 +53,8 @@ class Trajectory(NamedTuple):
         u_ref: [steps] input reference at each sample.
         error: [steps] tracking error output(x[k+1]) - y_ref[k].
         info: the controller's solution pytree stacked over samples.
+        y_ref_shift: [steps] integral-action shift added to the controller's output
+            reference at each sample (zeros without integral action).
     """
 
     t: Any
@@ -52,6 +65,7 @@ class Trajectory(NamedTuple):
     u_ref: Any
     error: Any
     info: Any
+    y_ref_shift: Any
 
 
 def day_night_light(t, amplitude=280.0, base=None):
@@ -75,7 +89,7 @@ def _as_sequence(name, v, n):
 
 
 def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Optional[Callable] = None,
-             key=None, noise_std=0.1, fallback: str = "nonfinite") -> Trajectory:
+             key=None, noise_std=0.1, fallback: str = "nonfinite", integral_gain=0.0) -> Trajectory:
     """Simulate one closed loop of ``steps`` samples (jit- and vmap-able).
 
     Args:
@@ -90,6 +104,9 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
         noise_std: standard deviation of the noise on the measured output (0: off).
         fallback: ``"nonfinite"`` (default; the controller's own safe input) or
             ``"unconverged"`` (also apply u_ref[k] when a solve did not converge).
+        integral_gain: K_I >= 0 (1/day) of the offset-free integral action (see the
+            module docstring); 0 (default) turns it off. Traced: it can be vmapped
+            over or differentiated.
 
     Returns:
         :class:`Trajectory`.
@@ -120,19 +137,29 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
     if _checks.is_concrete(noise_std):
         if not np.isfinite(noise_std) or noise_std < 0:
             raise ValueError(f"`noise_std` must be a finite number >= 0, got {noise_std!r}")
+    check_integral_gain(integral_gain)
     key = jax.random.PRNGKey(0) if key is None else key
     return _simulate_jit(ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref, jnp.asarray(theta_plant, jnp.float64),
-                         key, jnp.asarray(noise_std, jnp.float64), steps=int(steps), light=light,
-                         fallback=fallback)
+                         key, jnp.asarray(noise_std, jnp.float64), jnp.asarray(integral_gain, jnp.float64),
+                         steps=int(steps), light=light, fallback=fallback)
+
+
+def check_integral_gain(integral_gain):
+    """Public-boundary check: a finite scalar >= 0."""
+    if _checks.is_concrete(integral_gain):
+        a = np.asarray(integral_gain, dtype=np.float64)
+        if a.ndim != 0 or not np.isfinite(a) or a < 0:
+            raise ValueError(f"`integral_gain` must be a finite number >= 0, got {integral_gain!r}")
 
 
 @partial(jax.jit, static_argnames=("steps", "light", "fallback"))
-def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps, light, fallback):
+def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, *, steps, light, fallback):
     return simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, steps=steps, light=light,
-                         fallback=fallback)
+                         fallback=fallback, integral_gain=integral_gain)
 
 
-def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps, light=None, fallback="nonfinite"):
+def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps, light=None, fallback="nonfinite",
+                  integral_gain=0.0):
     """The traced closed loop (no checks): ``lax.scan`` over samples."""
     prob = ctrl.prob
     model = prob.model
@@ -143,17 +170,25 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
     ts = Ts * jnp.arange(steps + 1, dtype=jnp.float64)
     mi = model.measured_output_index
 
+    span = jnp.maximum(jnp.abs(prob.u_max - prob.u_min), 1.0)
+    # target of the output measured at sample k is y_ref[k-1] (none at k = 0)
+    y_target = jnp.concatenate([y_ref[:1], y_ref[:steps - 1]])
+
     def body(carry, inp):
-        x, warm = carry
-        k, e, ur, yr = inp
+        x, warm, z, u_prev = carry
+        k, e, ur, yr, yt = inp
         y = model.output(x) + e
         x_meas = x.at[mi].set(y)
-        sol = ctrl.solve_core(x_meas, ur, yr, None, warm)
+        # integral action with conditional integration (frozen while the last input is saturated)
+        saturated = (u_prev <= prob.u_min + 1e-9 * span) | (u_prev >= prob.u_max - 1e-9 * span)
+        z = z + jnp.where((k > 0) & ~saturated, Ts * (yt - y), 0.0)
+        shift = integral_gain * z
+        sol = ctrl.solve_core(x_meas, ur, yr + shift, None, warm)
         u = sol.u[0]
         if fallback == "unconverged":
             u = jnp.where(sol.converged, u, jnp.clip(ur[0], prob.u_min, prob.u_max))
         x_next = step_sample(model.rhs, x, u, prob.w, theta_plant, prob.Td, prob.n_sub, t0=ts[k], light=light)
-        return (x_next, sol), (x_next, u, y, sol)
+        return (x_next, sol, z, u), (x_next, u, y, sol, shift)
 
     # the warm start of sample 0: a "previous solution" whose shift is u_ref[0:Np-1]
     # followed by u_ref[Np-2] (the reference itself, up to its last entry)
@@ -164,7 +199,9 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
     # rematerialise each sample in reverse mode (tuning): keeps gradient memory O(steps * state)
     # instead of storing every solver intermediate of every sample; no effect on the forward pass
     body = jax.checkpoint(body)
-    (_, _), (xs, us, ys, info) = lax.scan(body, (x0, warm0), (jnp.arange(steps), noise, U_ref, Y_ref))
+    z0 = jnp.zeros((), jnp.float64)
+    carry0 = (x0, warm0, z0, jnp.clip(u_ref[0], prob.u_min, prob.u_max).astype(jnp.float64))
+    _, (xs, us, ys, info, shifts) = lax.scan(body, carry0, (jnp.arange(steps), noise, U_ref, Y_ref, y_target))
     x_all = jnp.concatenate([x0[None], xs])
     err = jax.vmap(model.output)(xs) - y_ref[:steps]
-    return Trajectory(ts, x_all, us, ys, y_ref[:steps], u_ref[:steps], err, info)
+    return Trajectory(ts, x_all, us, ys, y_ref[:steps], u_ref[:steps], err, info, shifts)

@@ -92,6 +92,26 @@ def test_explicit_thetas_and_chunking(setup):
     np.testing.assert_array_equal(np.asarray(a.failures), np.asarray(c.failures))
 
 
+def test_integral_action_equals_simulate(setup):
+    """integral_gain passes through: each run equals lj.simulate with the same gain (1e-10), and
+    the action changes the runs (it is not silently dropped)."""
+    prob, ref, ctrls = setup
+    key = jax.random.PRNGKey(3)
+    thetas = draw_parameters(prob, key, 3, 0.3)
+    keys = noise_keys(key, 3)
+    mc = lj.monte_carlo(ctrls["NMPC"], key, n_runs=3, steps=STEPS, u_ref=ref.u_ref, y_ref=ref.y_ref,
+                        integral_gain=50.0)
+    plain = lj.monte_carlo(ctrls["NMPC"], key, n_runs=3, steps=STEPS, u_ref=ref.u_ref, y_ref=ref.y_ref)
+    for i in range(3):
+        tr = lj.simulate(ctrls["NMPC"], prob.x0, ref.u_ref, ref.y_ref, steps=STEPS, theta_plant=thetas[i],
+                         key=keys[i], integral_gain=50.0)
+        np.testing.assert_allclose(mc.u[i], tr.u, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(mc.y_ref_shift[i], tr.y_ref_shift, rtol=1e-10, atol=1e-12)
+    assert np.max(np.abs(np.asarray(mc.u) - np.asarray(plain.u))) > 1e-6
+    with pytest.raises(ValueError, match="integral_gain"):
+        lj.monte_carlo(ctrls["NMPC"], key, n_runs=2, steps=2, integral_gain=-1.0)
+
+
 def test_bad_input(setup):
     prob, ref, ctrls = setup
     c = ctrls["NMPC"]

@@ -212,3 +212,75 @@ def test_vmap_over_plant_parameters(prob, vmapped):
     # the plants differ: the faster-growing plant ends higher
     X_end = np.asarray(out.x[:, -1, 0])
     assert X_end[1] > X_end[0] > X_end[2]
+
+
+# ---------------------------------------------------------------- offset-free integral action (SPEC section 7)
+
+
+def test_integral_action_removes_the_offset(prob, ctrl):
+    """theta_real plant, constant reference (X, D) = (25, 0.71), no noise: the NMPC's steady
+    offset (~0.8, SPEC 5.1) is removed by the integral action, and K_I = 0 is the default loop
+    exactly. Same shapes as the other 144-step runs: no new compilation."""
+    th = lj.theta_real(prob)
+    base = lj.simulate(ctrl, prob.x0, 0.71, 25.0, steps=DAY, theta_plant=th, noise_std=0.0)
+    zero = lj.simulate(ctrl, prob.x0, 0.71, 25.0, steps=DAY, theta_plant=th, noise_std=0.0, integral_gain=0.0)
+    np.testing.assert_array_equal(np.asarray(base.u), np.asarray(zero.u))
+    assert np.all(np.asarray(zero.y_ref_shift) == 0.0)
+    pi = lj.simulate(ctrl, prob.x0, 0.71, 25.0, steps=DAY, theta_plant=th, noise_std=0.0, integral_gain=10.0)
+    e0, e1 = np.asarray(base.error), np.asarray(pi.error)
+    assert np.mean(e0[-24:]) > 0.7                      # the offset without integral action
+    assert abs(np.mean(e1[-24:])) < 2e-3 and np.max(np.abs(e1[-24:])) < 5e-3
+    assert np.mean(np.abs(e1)) < 0.2 * np.mean(np.abs(e0))
+    # the setpoint shift converges to minus the offset the controller would otherwise leave
+    assert float(pi.y_ref_shift[-1]) == pytest.approx(-np.mean(e0[-24:]), rel=0.1)
+    assert bool(jnp.all(pi.info.converged))
+
+
+def test_integral_action_antiwindup(prob, ctrl):
+    """An unreachable reference drives D to its lower bound: the integrator is frozen there
+    (conditional integration), so the shift stays 0 instead of winding up."""
+    th = lj.theta_real(prob)
+    tr = lj.simulate(ctrl, prob.x0, 0.71, 60.0, steps=DAY, theta_plant=th, noise_std=0.0, integral_gain=10.0)
+    u = np.asarray(tr.u)
+    assert np.all(u <= prob.u_min + 1e-9)
+    assert np.all(np.asarray(tr.y_ref_shift) == 0.0)
+
+
+def test_python_loop_with_integral_action(prob, ctrl, short_refs):
+    """An independent loop of ctrl.solve with the documented integral law
+    z_k = z_{k-1} + Ts (y_ref[k-1] - y_k) (frozen while the last input is saturated) and the
+    reference shifted by K_I z_k reproduces simulate to 1e-10 (noisy, day/night light)."""
+    u_ref, y_ref = (np.asarray(a) for a in short_refs)
+    th = lj.theta_real(prob)
+    kI = 10.0
+    traj = lj.simulate(ctrl, prob.x0, u_ref, y_ref, steps=SHORT, theta_plant=th, light=lj.day_night_light,
+                       key=jax.random.PRNGKey(5), noise_std=0.1, integral_gain=kI)
+    Np = prob.Np
+    noise = np.asarray(traj.y) - np.asarray(traj.x[:-1, 0])
+    x = jnp.asarray(prob.x0)
+    warm = jnp.concatenate([jnp.asarray(u_ref[:Np - 1]), jnp.asarray(u_ref[Np - 2:Np - 1])])
+    plant = jax.jit(lambda x, u, t0: lj.step_sample(prob.model.rhs, x, u, prob.w, th, prob.Td, prob.n_sub, t0=t0,
+                                                    light=lj.day_night_light))
+    z, u_prev = 0.0, float(np.clip(u_ref[0], prob.u_min, prob.u_max))
+    shifts = []
+    for k in range(SHORT):
+        y = float(x[0]) + noise[k]
+        span = max(abs(prob.u_max - prob.u_min), 1.0)
+        if k > 0 and prob.u_min + 1e-9 * span < u_prev < prob.u_max - 1e-9 * span:
+            z += prob.Ts * (y_ref[k - 1] - y)
+        shifts.append(kI * z)
+        sol = ctrl.solve(x.at[0].set(y), u_ref[k:k + Np], y_ref[k:k + Np] + kI * z, warm=warm)
+        u = sol.u[0]
+        u_prev = float(u)
+        x = plant(x, u, k * prob.Ts)
+        warm = jnp.concatenate([sol.u[1:], sol.u[-1:]])
+        assert abs(float(u) - float(traj.u[k])) <= 1e-10, k
+        np.testing.assert_allclose(np.asarray(x), np.asarray(traj.x[k + 1]), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(traj.y_ref_shift), shifts, rtol=1e-10, atol=1e-13)
+    assert np.max(np.abs(shifts)) > 1e-3  # the integral action did act
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), [1.0, 2.0]])
+def test_integral_gain_bad_input(prob, ctrl, bad):
+    with pytest.raises(ValueError, match="integral_gain"):
+        lj.simulate(ctrl, prob.x0, 0.71, 25.0, steps=DAY, integral_gain=bad)

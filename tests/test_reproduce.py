@@ -1,0 +1,73 @@
+"""`lrmpc reproduce --quick` end to end: the project's main job writes every promised file.
+
+Checks the outputs against what the run itself computed (the tables' CSVs equal the
+summary's numbers), that solver failures are counted, and the paper's qualitative claims
+that hold even in the short (10-run) version: NMPC has the largest scenario-1 error, and
+the beyond-the-paper integral action lowers the scenario-1 error of every controller.
+"""
+
+import csv
+import json
+import math
+import os
+
+import pytest
+
+from lrmpc_jax import reproduce as R
+
+FIGURES = ["fig1_tracking_X.png", "fig8_integral_action_X.png"]
+TABLES = ["table3_timing", "table4_montecarlo", "light_disturbance", "offset_free_integral_action",
+          "scenario1_tracking"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    summary = R.reproduce(out=str(out), quick=True, progress=False)
+    return out, summary
+
+
+@pytest.mark.slow
+def test_writes_every_file(run):
+    out, summary = run
+    names = set(os.listdir(out))
+    for f in FIGURES:
+        assert f in names and os.path.getsize(out / f) > 10_000, f
+    assert sum(n.endswith(".png") for n in names) >= 8
+    for t in TABLES:
+        assert {t + ".md", t + ".csv"} <= names, t
+    assert {"summary.json", "report.md"} <= names
+    with open(out / "summary.json") as fh:
+        on_disk = json.load(fh)
+    assert on_disk["settings"]["seed"] == 0 and on_disk["settings"]["quick"] is True
+    assert on_disk["settings"]["integral_gain_beyond_paper"] == R.INTEGRAL_GAIN
+    report = (out / "report.md").read_text()
+    assert "Table IV" in report and "integral action" in report
+
+
+@pytest.mark.slow
+def test_tables_match_the_summary(run):
+    out, summary = run
+    with open(out / "table4_montecarlo.csv") as fh:
+        rows = {r["controller"]: r for r in csv.DictReader(fh)}
+    for name, s in summary["table4_montecarlo"].items():
+        assert float(rows[name]["std of mean(X-X_ref)"]) == pytest.approx(s["std_of_mean_error"], rel=1e-12)
+        assert int(rows[name]["failed solves"]) == s["failed_solves"]
+        assert int(rows[name]["solves"]) == s["total_solves"] == s["n_runs"] * 144
+    with open(out / "offset_free_integral_action.csv") as fh:
+        rows = {r["controller"]: r for r in csv.DictReader(fh)}
+    for name, s in summary["beyond_paper_integral_action"].items():
+        assert float(rows[name]["scenario 1 mean |e|"]) == pytest.approx(summary["scenario1"][name]["mean_abs_error"])
+
+
+@pytest.mark.slow
+def test_claims_that_hold_in_the_quick_run(run):
+    _, summary = run
+    s1 = {n: v["mean_abs_error"] for n, v in summary["scenario1"].items()}
+    assert all(math.isfinite(v) for v in s1.values())
+    assert max(s1, key=s1.get) == "NMPC"                      # the paper's offset of the nominal controller
+    for name, v in summary["beyond_paper_integral_action"].items():
+        assert v["scenario1_mean_abs_error"] < v["scenario1_mean_abs_error_without"], name
+        assert v["failed_solves"] == 0, name
+    for name, t in summary["table3_timing"].items():
+        assert 0 < t["min_s"] <= t["mean_s"] <= t["max_s"], name
