@@ -21,8 +21,9 @@ from .references import case1_references
 from .simulate import _as_sequence, check_integral_gain, simulate_core
 
 
-#: runs per jitted call above which ``chunk_size="auto"`` splits a study
-AUTO_CHUNK = 1000
+#: runs per jitted call above which ``chunk_size="auto"`` splits a study (measured: per-run
+#: time is lowest for batches of ~100-250 runs on a 2-core CPU; larger ones spill the caches)
+AUTO_CHUNK = 250
 
 
 class MonteCarloResult(NamedTuple):
@@ -122,10 +123,12 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             the case-1 references of :func:`~lrmpc_jax.references.case1_references`).
         steps, light, noise_std, fallback, integral_gain: as in :func:`~lrmpc_jax.simulate.simulate`.
         chunk_size: number of runs per jitted call: ``"auto"`` (default) runs up to
-            1000 runs in one call and larger studies in chunks of 1000 (bounded
-            memory: a 10 000-run LRMPC study peaks at ~1.2 GB chunked against
-            ~3.7 GB in one call, and runs faster); ``None`` forces one call; an
-            integer sets the chunk. Every chunk has the same shape, so it compiles once.
+            ``AUTO_CHUNK`` = 250 runs in one call and larger studies in 250-run chunks:
+            bounded memory and better cache use (LRMPC on a 2-core CPU: 1000 runs in
+            18.2 s in one call, 16.7 s in chunks of 250; 10 000 runs peak at ~1.6 GB
+            chunked against ~3.7 GB in one call, 136 s against 186 s); ``None``
+            forces one call; an integer sets the chunk. Every chunk has the same
+            shape (the last is padded), so it compiles once.
 
     Returns:
         :class:`MonteCarloResult` (or a list/dict of them).

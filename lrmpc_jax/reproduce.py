@@ -45,8 +45,10 @@ def _write_table(out, name, header, rows):
         w = csv.writer(f)
         w.writerow(header)
         w.writerows(rows)
-    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    def fmt(v):  # markdown cell: pipes inside a cell ("mean |e|") must be escaped
+        return (f"{v:.4g}" if isinstance(v, float) else str(v)).replace("|", "\\|")
+
+    lines = ["| " + " | ".join(fmt(h) for h in header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
     with open(os.path.join(out, name + ".md"), "w") as f:
         f.write("\n".join(lines) + "\n")
