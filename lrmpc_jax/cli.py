@@ -89,7 +89,8 @@ def _cmd_montecarlo(args):
     for n in tqdm(names, desc="monte-carlo", unit="controller"):
         t0 = time.perf_counter()
         r = lj.monte_carlo(ctrls[n], key, n_runs=args.runs, spread=args.spread, steps=args.steps, light=light,
-                           noise_std=args.noise, chunk_size=args.chunk_size)
+                           noise_std=args.noise, chunk_size="auto" if args.chunk_size is None else args.chunk_size,
+                           integral_gain=args.integral_gain)
         jax.block_until_ready(r)
         results[n] = jax.device_get(r)
         summary[n] = lj.summarize(results[n]) | {"wall_time_s_incl_compile": time.perf_counter() - t0}
@@ -204,7 +205,10 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--noise", type=float, default=0.1, help="measurement noise std on X (default 0.1)")
     m.add_argument("--light", choices=("constant", "day-night"), default="constant", help="plant light profile")
     m.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
-    m.add_argument("--chunk-size", type=int, default=None, help="runs per jitted call (bounds memory)")
+    m.add_argument("--chunk-size", type=int, default=None,
+                   help="runs per jitted call (default: auto, 250-run chunks above 250 runs)")
+    m.add_argument("--integral-gain", type=float, default=0.0,
+                   help="K_I (1/day) of the offset-free integral action (beyond the paper; default 0: off)")
     m.add_argument("--out", default="results/montecarlo", help="output folder")
     m.set_defaults(func=_cmd_montecarlo)
     t = sub.add_parser("tune", help="tune the V/W weights by gradient through the closed loop (optax Adam)")
