@@ -42,3 +42,4 @@ from .montecarlo import (  # noqa: E402
 )
 from .tuning import TuneResult as TuneResult, closed_loop_objective as closed_loop_objective, tune as tune  # noqa: E402
 from .controllers.rnmpc import RNMPC as RNMPC, RNMPCSolution as RNMPCSolution  # noqa: E402
+from .estimate import EKF as EKF, EKFState as EKFState  # noqa: E402

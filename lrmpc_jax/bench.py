@@ -815,7 +815,7 @@ def markdown(records: List[Dict[str, Any]]) -> str:
                    + (" (`--quick`)." if start.get("quick") else "."))
     if start and start.get("persistent_compilation_cache"):
         out.append(f"JAX's persistent compilation cache was on ({start['persistent_compilation_cache']}): compile "
-                   "times may be cache loads (`LRMPC_NO_CACHE=1 lrmpc bench` measures real compiles; the "
+                   "times may be cache loads (unset `LRMPC_CACHE_DIR` to measure real compiles; the "
                    "Monte-Carlo scaling subprocesses always compile).")
     out.append("All times after compilation (compile time in its own column); JAX: median of repeated calls per "
                "state; ratios: scipy / JAX of the medians measured in the same run on the same inputs.")

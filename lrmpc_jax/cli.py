@@ -227,14 +227,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _enable_compilation_cache():
-    """Persist XLA compilations between command-line runs (set LRMPC_NO_CACHE=1 to disable)."""
+    """Persist XLA compilations between command-line runs when ``LRMPC_CACHE_DIR`` names a folder.
+
+    Off by default: XLA crashed twice in this project's long test sessions while reading
+    or writing its persistent cache, and a first run must not fail for a speed-up of reruns.
+    """
     import os
 
-    if os.environ.get("LRMPC_NO_CACHE"):
+    path = os.environ.get("LRMPC_CACHE_DIR")
+    if not path or os.environ.get("LRMPC_NO_CACHE"):
         return
     import jax
 
-    path = os.environ.get("LRMPC_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "lrmpc_jax", "xla"))
     try:
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

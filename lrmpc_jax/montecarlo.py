@@ -18,7 +18,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _checks
 from .references import case1_references
-from .simulate import _as_sequence, check_integral_gain, simulate_core
+from .simulate import _as_sequence, check_estimator, check_integral_gain, simulate_core
 
 
 #: runs per jitted call above which ``chunk_size="auto"`` splits a study (measured: per-run
@@ -31,7 +31,8 @@ class MonteCarloResult(NamedTuple):
     leading run axis, plus the plant draws and per-run summaries.
 
     Attributes:
-        t, x, u, y, y_ref, u_ref, error, info, y_ref_shift: as in ``Trajectory``, shape [n_runs, ...].
+        t, x, u, y, y_ref, u_ref, error, info, y_ref_shift, x_seen: as in ``Trajectory``, shape
+            [n_runs, ...].
         theta: [n_runs, ntheta] plant parameters of each run.
         mean_error: [n_runs] mean over the horizon of output - reference.
         rms_error: [n_runs] RMS of output - reference.
@@ -49,6 +50,7 @@ class MonteCarloResult(NamedTuple):
     error: Any
     info: Any
     y_ref_shift: Any
+    x_seen: Any
     theta: Any
     mean_error: Any
     rms_error: Any
@@ -68,10 +70,11 @@ def noise_keys(key, n_runs: int):
     return jax.random.split(jax.random.fold_in(key, 1), n_runs)
 
 
-def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fallback, integral_gain=0.0):
+def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fallback, integral_gain=0.0,
+               estimator=None):
     def one(theta, k):
         tr = simulate_core(ctrl, x0, u_ref, y_ref, theta, k, noise_std, steps=steps, light=light, fallback=fallback,
-                           integral_gain=integral_gain)
+                           integral_gain=integral_gain, estimator=estimator)
         e = tr.error
         return MonteCarloResult(
             *tr, theta=theta, mean_error=jnp.mean(e), rms_error=jnp.sqrt(jnp.mean(e * e)),
@@ -109,7 +112,7 @@ def _mesh():
 def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs: int = 100, spread: float = 0.3,
                 thetas=None, *, x0=None, u_ref=None, y_ref=None, steps: int = 144, light=None,
                 noise_std=0.1, fallback: str = "nonfinite", chunk_size: Union[int, str, None] = "auto",
-                integral_gain=0.0):
+                integral_gain=0.0, estimator=None):
     """Run ``n_runs`` closed loops in one jitted, vmapped call.
 
     Args:
@@ -121,7 +124,8 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         thetas: optional [n_runs, ntheta] plant parameters instead of random draws.
         x0, u_ref, y_ref: initial state and references (defaults: ``prob.x0`` and
             the case-1 references of :func:`~lrmpc_jax.references.case1_references`).
-        steps, light, noise_std, fallback, integral_gain: as in :func:`~lrmpc_jax.simulate.simulate`.
+        steps, light, noise_std, fallback, integral_gain, estimator: as in
+            :func:`~lrmpc_jax.simulate.simulate` (one estimator for every run).
         chunk_size: number of runs per jitted call: ``"auto"`` (default) runs up to
             ``AUTO_CHUNK`` = 250 runs in one call and larger studies in 250-run chunks:
             bounded memory and better cache use (LRMPC on a 2-core CPU: 1000 runs in
@@ -143,12 +147,12 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
     if isinstance(ctrl, Mapping):
         return {k: monte_carlo(c, key, n_runs, spread, thetas, x0=x0, u_ref=u_ref, y_ref=y_ref, steps=steps,
                                light=light, noise_std=noise_std, fallback=fallback, chunk_size=chunk_size,
-                               integral_gain=integral_gain)
+                               integral_gain=integral_gain, estimator=estimator)
                 for k, c in ctrl.items()}
     if isinstance(ctrl, (list, tuple)):
         return [monte_carlo(c, key, n_runs, spread, thetas, x0=x0, u_ref=u_ref, y_ref=y_ref, steps=steps,
                             light=light, noise_std=noise_std, fallback=fallback, chunk_size=chunk_size,
-                            integral_gain=integral_gain)
+                            integral_gain=integral_gain, estimator=estimator)
                 for c in ctrl]
     prob = ctrl.prob
     if not isinstance(steps, (int, np.integer)) or steps < 1:
@@ -183,6 +187,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
     x0 = jnp.asarray(x0, jnp.float64)
     noise_std = jnp.asarray(noise_std, jnp.float64)
     check_integral_gain(integral_gain)
+    check_estimator(estimator, prob)
     integral_gain = jnp.asarray(integral_gain, jnp.float64)
 
     mesh = _mesh()
@@ -212,7 +217,8 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             sh = NamedSharding(mesh, PartitionSpec("runs"))
             th = jax.device_put(th, sh)
             ks = jax.device_put(ks, sh)
-        out = _run_batch_jit(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain)
+        out = _run_batch_jit(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain,
+                             estimator)
         pieces.append(jax.tree_util.tree_map(lambda a: a[:m], out) if pad else out)
     if len(pieces) == 1:
         return pieces[0]

@@ -55,6 +55,8 @@ class Trajectory(NamedTuple):
         info: the controller's solution pytree stacked over samples.
         y_ref_shift: [steps] integral-action shift added to the controller's output
             reference at each sample (zeros without integral action).
+        x_seen: [steps, nx] the state the controller was given at each sample: the
+            measured output with the other states exact, or the estimator's estimate.
     """
 
     t: Any
@@ -66,6 +68,7 @@ class Trajectory(NamedTuple):
     error: Any
     info: Any
     y_ref_shift: Any
+    x_seen: Any
 
 
 def day_night_light(t, amplitude=280.0, base=None):
@@ -89,7 +92,8 @@ def _as_sequence(name, v, n):
 
 
 def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Optional[Callable] = None,
-             key=None, noise_std=0.1, fallback: str = "nonfinite", integral_gain=0.0) -> Trajectory:
+             key=None, noise_std=0.1, fallback: str = "nonfinite", integral_gain=0.0,
+             estimator=None) -> Trajectory:
     """Simulate one closed loop of ``steps`` samples (jit- and vmap-able).
 
     Args:
@@ -107,6 +111,11 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
         integral_gain: K_I >= 0 (1/day) of the offset-free integral action (see the
             module docstring); 0 (default) turns it off. Traced: it can be vmapped
             over or differentiated.
+        estimator: ``None`` (default: the controller sees the measured output and the
+            exact other states, as in the paper) or a soft sensor such as
+            :class:`lrmpc_jax.estimate.EKF`, whose estimate from the noisy output alone
+            the controller then sees (its ``predict(state, u)`` / ``update(state, y)``
+            run inside the loop).
 
     Returns:
         :class:`Trajectory`.
@@ -138,10 +147,25 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
         if not np.isfinite(noise_std) or noise_std < 0:
             raise ValueError(f"`noise_std` must be a finite number >= 0, got {noise_std!r}")
     check_integral_gain(integral_gain)
+    check_estimator(estimator, prob)
     key = jax.random.PRNGKey(0) if key is None else key
     return _simulate_jit(ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref, jnp.asarray(theta_plant, jnp.float64),
-                         key, jnp.asarray(noise_std, jnp.float64), jnp.asarray(integral_gain, jnp.float64),
+                         key, jnp.asarray(noise_std, jnp.float64), jnp.asarray(integral_gain, jnp.float64), estimator,
                          steps=int(steps), light=light, fallback=fallback)
+
+
+def check_estimator(estimator, prob):
+    """Public-boundary check: None or an object with init/predict/update on the same model."""
+    if estimator is None:
+        return
+    for m in ("init", "predict", "update"):
+        if not callable(getattr(estimator, m, None)):
+            raise ValueError(f"`estimator` must be None or a filter with init/predict/update (e.g. lj.EKF), "
+                             f"got {type(estimator).__name__}")
+    est_prob = getattr(estimator, "prob", None)
+    if est_prob is not None and est_prob.model.nx != prob.model.nx:
+        raise ValueError(f"`estimator` is for a model with {est_prob.model.nx} states, the controller's has "
+                         f"{prob.model.nx}")
 
 
 def check_integral_gain(integral_gain):
@@ -153,13 +177,14 @@ def check_integral_gain(integral_gain):
 
 
 @partial(jax.jit, static_argnames=("steps", "light", "fallback"))
-def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, *, steps, light, fallback):
+def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, estimator, *, steps, light,
+                  fallback):
     return simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, steps=steps, light=light,
-                         fallback=fallback, integral_gain=integral_gain)
+                         fallback=fallback, integral_gain=integral_gain, estimator=estimator)
 
 
 def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps, light=None, fallback="nonfinite",
-                  integral_gain=0.0):
+                  integral_gain=0.0, estimator=None):
     """The traced closed loop (no checks): ``lax.scan`` over samples."""
     prob = ctrl.prob
     model = prob.model
@@ -175,10 +200,16 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
     y_target = jnp.concatenate([y_ref[:1], y_ref[:steps - 1]])
 
     def body(carry, inp):
-        x, warm, z, u_prev = carry
+        x, warm, z, u_prev, est = carry
         k, e, ur, yr, yt = inp
         y = model.output(x) + e
-        x_meas = x.at[mi].set(y)
+        if estimator is None:
+            x_meas = x.at[mi].set(y)
+        else:  # soft sensor: propagate with the last applied input (not before the first sample), then correct
+            pred = estimator.predict(est, u_prev)
+            est = jax.tree_util.tree_map(lambda a, b: jnp.where(k > 0, a, b), pred, est)
+            est = estimator.update(est, y)
+            x_meas = est.x
         # integral action with conditional integration (frozen while the last input is saturated)
         saturated = (u_prev <= prob.u_min + 1e-9 * span) | (u_prev >= prob.u_max - 1e-9 * span)
         z = z + jnp.where((k > 0) & ~saturated, Ts * (yt - y), 0.0)
@@ -188,7 +219,7 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
         if fallback == "unconverged":
             u = jnp.where(sol.converged, u, jnp.clip(ur[0], prob.u_min, prob.u_max))
         x_next = step_sample(model.rhs, x, u, prob.w, theta_plant, prob.Td, prob.n_sub, t0=ts[k], light=light)
-        return (x_next, sol, z, u), (x_next, u, y, sol, shift)
+        return (x_next, sol, z, u, est), (x_next, u, y, sol, shift, x_meas)
 
     # the warm start of sample 0: a "previous solution" whose shift is u_ref[0:Np-1]
     # followed by u_ref[Np-2] (the reference itself, up to its last entry)
@@ -200,8 +231,9 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
     # instead of storing every solver intermediate of every sample; no effect on the forward pass
     body = jax.checkpoint(body)
     z0 = jnp.zeros((), jnp.float64)
-    carry0 = (x0, warm0, z0, jnp.clip(u_ref[0], prob.u_min, prob.u_max).astype(jnp.float64))
-    _, (xs, us, ys, info, shifts) = lax.scan(body, carry0, (jnp.arange(steps), noise, U_ref, Y_ref, y_target))
+    est0 = None if estimator is None else estimator.init()
+    carry0 = (x0, warm0, z0, jnp.clip(u_ref[0], prob.u_min, prob.u_max).astype(jnp.float64), est0)
+    _, (xs, us, ys, info, shifts, seen) = lax.scan(body, carry0, (jnp.arange(steps), noise, U_ref, Y_ref, y_target))
     x_all = jnp.concatenate([x0[None], xs])
     err = jax.vmap(model.output)(xs) - y_ref[:steps]
-    return Trajectory(ts, x_all, us, ys, y_ref[:steps], u_ref[:steps], err, info, shifts)
+    return Trajectory(ts, x_all, us, ys, y_ref[:steps], u_ref[:steps], err, info, shifts, seen)

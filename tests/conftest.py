@@ -3,10 +3,31 @@ import os
 import jax
 
 jax.config.update("jax_enable_x64", True)
-# Many test modules compile the same closed loops and solvers: a persistent XLA
-# cache lets identical programs compiled by different modules share one compile.
-jax.config.update("jax_compilation_cache_dir",
-                  os.environ.get("LRMPC_TEST_CACHE", os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "jax")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# No persistent XLA compilation cache by default. Sessions 2-3 shared one between test
+# modules and notebook kernels to save compile time, but in two long local runs XLA
+# crashed inside the cache itself (a segfault deserialising an entry, an abort
+# serialising one), late in the session, never in a module run alone. Compiling
+# again is slower but cannot crash that way. LRMPC_TEST_CACHE=<dir> turns a
+# persistent cache back on (e.g. for quick local reruns of single modules).
+_cache = os.environ.get("LRMPC_TEST_CACHE")
+if _cache:
+    jax.config.update("jax_compilation_cache_dir", _cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 import lrmpc_jax  # noqa: E402,F401  (enables x64 too)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's in-memory compilation caches after each test module.
+
+    Every jitted variant compiled by a module otherwise stays alive until the session
+    ends; with ~900 tests that is thousands of executables, and late in such sessions
+    XLA crashed (segfault in compile, abort serialising) in modules that pass alone.
+    Later modules recompile what they need.
+    """
+    yield
+    jax.clear_caches()

@@ -1,4 +1,4 @@
-"""`lrmpc reproduce --quick` end to end: the project's main job writes every promised file.
+"""`lrmpc reproduce --quick` end to end (a subprocess of the CLI): the project's main job writes every promised file.
 
 Checks the outputs against what the run itself computed (the tables' CSVs equal the
 summary's numbers), that solver failures are counted, and the paper's qualitative claims
@@ -10,6 +10,8 @@ import csv
 import json
 import math
 import os
+import subprocess
+import sys
 
 import pytest
 
@@ -22,8 +24,16 @@ TABLES = ["table3_timing", "table4_montecarlo", "light_disturbance", "offset_fre
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
+    """The command-line entry point, as a user runs it, in its own process (its compilations do not
+    pile up in the test session's process)."""
     out = tmp_path_factory.mktemp("reproduce")
-    summary = R.reproduce(out=str(out), quick=True, progress=False)
+    cmd = [sys.executable, "-m", "lrmpc_jax.cli", "reproduce", "--quick", "--no-progress", "--out", str(out)]
+    env = {k: v for k, v in os.environ.items() if k != "LRMPC_CACHE_DIR"}
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    assert "wrote figures, tables and summary.json" in res.stdout
+    with open(out / "summary.json") as fh:
+        summary = json.load(fh)
     return out, summary
 
 
