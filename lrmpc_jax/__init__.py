@@ -3,43 +3,55 @@
 Importing the package enables JAX's float64 mode (``jax_enable_x64``): this is
 the one place the library changes a global JAX setting, because every solver
 here (the hard-case LRMPC QP in particular) needs float64.
+
+Layout: the generic library (``model``, ``problem``, ``integrate``,
+``sensitivity``, ``solvers``, ``controllers``, ``simulate``, ``montecarlo``,
+``estimate``, ``tuning``), the paper's case study (``cases.droop``) and the
+application layer (``app``: the ``lrmpc`` command line, the reproduction, the
+benchmark suite).
 """
 
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from . import _results as RESULTS  # noqa: E402
-from .model import DROOP as DROOP, Model as Model, droop_rhs as droop_rhs  # noqa: E402
-from .problem import (  # noqa: E402
-    Problem as Problem,
-    make_problem as make_problem,
-    paper_problem as paper_problem,
-    theta_mirror as theta_mirror,
-    theta_real as theta_real,
-)
-from .integrate import predict as predict, rk4_step as rk4_step, step_sample as step_sample  # noqa: E402
-from .sensitivity import linearize as linearize  # noqa: E402
-from .qp import QPSolution as QPSolution, solve_box_qp as solve_box_qp  # noqa: E402
+__version__ = "0.2.0"
 
-__version__ = "0.1.0"
-from .controllers.nmpc import NMPC as NMPC, NMPCSolution as NMPCSolution  # noqa: E402
-from .simulate import Trajectory as Trajectory, day_night_light as day_night_light, simulate as simulate  # noqa: E402
-from .linesearch import GoldenResult as GoldenResult, golden_section as golden_section  # noqa: E402
-from .references import (  # noqa: E402
-    CASE1_D_REF as CASE1_D_REF,
-    case1_references as case1_references,
-    case2_references as case2_references,
-    equilibrium as equilibrium,
+from . import _results as RESULTS
+from .cases.droop import (
+    CASE1_D_REF,
+    DROOP,
+    case1_references,
+    case2_references,
+    day_night_light,
+    droop_rhs,
+    equilibrium,
+    paper_problem,
+    theta_mirror,
+    theta_real,
 )
-from .rrls import RRLSSolution as RRLSSolution, rrls as rrls, rrls_lower_level as rrls_lower_level  # noqa: E402
-from .controllers.lrmpc import LRMPC as LRMPC, LRMPCSolution as LRMPCSolution  # noqa: E402
-from .montecarlo import (  # noqa: E402
-    MonteCarloResult as MonteCarloResult,
-    draw_parameters as draw_parameters,
-    monte_carlo as monte_carlo,
-    summarize as summarize,
-)
-from .tuning import TuneResult as TuneResult, closed_loop_objective as closed_loop_objective, tune as tune  # noqa: E402
-from .controllers.rnmpc import RNMPC as RNMPC, RNMPCSolution as RNMPCSolution  # noqa: E402
-from .estimate import EKF as EKF, EKFState as EKFState  # noqa: E402
+from .controllers.base import Controller
+from .controllers.lrmpc import LRMPC, LRMPCSolution
+from .controllers.nmpc import NMPC, NMPCSolution
+from .controllers.rnmpc import RNMPC, RNMPCSolution
+from .estimate import EKF, EKFState
+from .integrate import predict, rk4_step, step_sample
+from .model import Model
+from .montecarlo import MonteCarloResult, draw_parameters, monte_carlo, summarize
+from .problem import Problem, growth_extremes, make_problem
+from .sensitivity import linearize
+from .simulate import Trajectory, simulate
+from .solvers.linesearch import GoldenResult, golden_section
+from .solvers.qp import QPSolution, solve_box_qp
+from .solvers.rrls import RRLSSolution, rrls, rrls_lower_level
+from .tuning import TuneResult, closed_loop_objective, tune
+
+__all__ = [
+    "CASE1_D_REF", "DROOP", "EKF", "EKFState", "GoldenResult", "LRMPC", "LRMPCSolution", "Model",
+    "MonteCarloResult", "NMPC", "NMPCSolution", "Controller", "Problem", "QPSolution", "RESULTS", "RNMPC",
+    "RNMPCSolution", "RRLSSolution", "TuneResult", "Trajectory", "case1_references", "case2_references",
+    "closed_loop_objective", "day_night_light", "draw_parameters", "droop_rhs", "equilibrium",
+    "golden_section", "growth_extremes", "linearize", "make_problem", "monte_carlo", "paper_problem",
+    "predict", "rk4_step", "rrls", "rrls_lower_level", "simulate", "solve_box_qp", "step_sample",
+    "summarize", "theta_mirror", "theta_real", "tune",
+]

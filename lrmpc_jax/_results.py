@@ -14,6 +14,7 @@ MAX_STEPS_REACHED = 1
 NONFINITE = 2
 QP_NOT_CONVERGED = 3
 LINESEARCH_FAILED = 4
+INFEASIBLE = 5
 
 MESSAGES = {
     SUCCESSFUL: "successful",
@@ -25,12 +26,29 @@ MESSAGES = {
     "the QP `maxiter`.",
     LINESEARCH_FAILED: "the line search found no decrease; the problem may be badly "
     "scaled or the tolerance too tight.",
+    INFEASIBLE: "the constraints are infeasible (no point satisfies them all); check the "
+    "bounds and the constraint rows for conflicts.",
 }
 
 
 def message(code) -> str:
     """Human-readable message of a status code (concrete int or 0-d array)."""
     return MESSAGES.get(int(code), f"unknown status {int(code)}")
+
+
+def select(*cases, default=SUCCESSFUL):
+    """The status code of the first true condition, in priority order.
+
+    ``cases`` are ``(condition, code)`` pairs (conditions: bool scalars or arrays,
+    traced or not); ``default`` applies when none holds. Every solver here builds
+    its ``status`` with this one function, e.g.::
+
+        status = RESULTS.select((~finite, NONFINITE), (~qp_ok, QP_NOT_CONVERGED))
+    """
+    out = jnp.asarray(default, dtype=jnp.int32)
+    for cond, code in reversed(cases):
+        out = jnp.where(cond, jnp.asarray(code, jnp.int32), out)
+    return out
 
 
 def worst(*codes):

@@ -1,7 +1,7 @@
 """Vectorised Monte-Carlo closed loops: ``jax.vmap`` of the simulator in ONE jitted call.
 
 Plant parameters are drawn independently and uniformly within +-spread of
-nominal (SPEC section 5.3), one noise key per run; both depend only on ``key``,
+nominal, one noise key per run; both depend only on ``key``,
 so several controllers run on the same key see the same draws (paired
 comparisons). With several devices visible, the runs are sharded over a 1-D
 mesh (``jax.sharding``) with no change to the caller's code.
@@ -17,7 +17,6 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _checks
-from .references import case1_references
 from .simulate import _as_sequence, check_estimator, check_integral_gain, simulate_core
 
 
@@ -90,17 +89,24 @@ _run_batch_jit = jax.jit(_run_batch, static_argnames=("steps", "light", "fallbac
 _REF_CACHE: dict = {}
 
 
-def _case1_cached(prob, steps: int):
-    """case1_references(prob, steps), memoised on the problem's concrete data
-    (computing them takes ~0.1 s, a tenth of a 100-run LRMPC study)."""
+def default_references(prob, steps: int):
+    """``prob.references(prob, steps)`` (the problem's default references), memoised
+    on the problem's concrete data (computing them can cost a noticeable fraction of a
+    small study).
+
+    Raises:
+        ValueError: the problem defines no default references.
+    """
+    if prob.references is None:
+        raise ValueError("give `u_ref` and `y_ref`: the problem defines no default `references`")
     leaves, treedef = jax.tree_util.tree_flatten(prob)
     if not _checks.is_concrete(leaves):  # traced problem data: no caching
-        return case1_references(prob, steps)
+        return prob.references(prob, steps)
     key = (treedef, steps) + tuple(np.asarray(v).tobytes() for v in leaves)
     if key not in _REF_CACHE:
         if len(_REF_CACHE) >= 16:
             _REF_CACHE.pop(next(iter(_REF_CACHE)))
-        _REF_CACHE[key] = case1_references(prob, steps)
+        _REF_CACHE[key] = prob.references(prob, steps)
     return _REF_CACHE[key]
 
 
@@ -123,7 +129,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         spread: relative half-width of the uniform parameter draws (0.3 = +-30 %).
         thetas: optional [n_runs, ntheta] plant parameters instead of random draws.
         x0, u_ref, y_ref: initial state and references (defaults: ``prob.x0`` and
-            the case-1 references of :func:`~lrmpc_jax.references.case1_references`).
+            the problem's own default references, ``prob.references``).
         steps, light, noise_std, fallback, integral_gain, estimator: as in
             :func:`~lrmpc_jax.simulate.simulate` (one estimator for every run).
         chunk_size: number of runs per jitted call: ``"auto"`` (default) runs up to
@@ -169,16 +175,15 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         thetas = _checks.check_array("thetas", thetas, ndim=2)
         if thetas.shape[1] != prob.model.ntheta:
             raise ValueError(f"`thetas` must have shape (n_runs, {prob.model.ntheta}), got {thetas.shape}")
-        if np.any(np.asarray(thetas) <= 0) and prob.model.name == "droop":
-            raise ValueError("`thetas` must be positive for the Droop model")
+        if prob.model.theta_positive and np.any(np.asarray(thetas) <= 0):
+            raise ValueError(f"`thetas` must be positive for the model {prob.model.name!r} (theta_positive)")
         thetas = jnp.asarray(thetas)
     n = thetas.shape[0]
     keys = noise_keys(key, n)
     if u_ref is None and y_ref is None:
-        ref = _case1_cached(prob, steps)
-        u_ref, y_ref = ref.u_ref, ref.y_ref
+        u_ref, y_ref = default_references(prob, steps)[:2]
     elif u_ref is None or y_ref is None:
-        raise ValueError("give both `u_ref` and `y_ref`, or neither (case-1 references)")
+        raise ValueError("give both `u_ref` and `y_ref`, or neither (the problem's default references)")
     u_ref = _as_sequence("u_ref", u_ref, steps + prob.Np)
     y_ref = _as_sequence("y_ref", y_ref, steps + prob.Np)
     x0 = prob.x0 if x0 is None else x0

@@ -10,39 +10,35 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
-from .model import DROOP, DROOP_THETA_NOM, Model
-
-#: Table II: sampling period 10 min and RK4 step 12 s, in days.
-TS_PAPER = 1.0 / 144.0
-TD_PAPER = 1.0 / 7200.0
-S_IN_PAPER = 100.0
-I_OPT_PAPER = math.sqrt(150.0 * 2000.0)  # sqrt(K_sI K_iI) = 547.72...
-X0_PAPER = (24.95, 4.0, 0.05)
-
+from .model import Model
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Problem:
-    """MPC problem (paper Tables I-II by default, see :func:`paper_problem`).
+    """MPC problem (the paper's is :func:`lrmpc_jax.paper_problem`).
 
     Attributes:
         model: the :class:`~lrmpc_jax.model.Model` (static).
         Np: prediction horizon in samples (static).
-        Ts: sampling period [days] (static).
-        Td: RK4 step [days] (static); ``Ts / Td`` must be an integer.
+        Ts: sampling period, in the model's time unit (static).
+        Td: RK4 step, same unit (static); ``Ts / Td`` must be an integer.
         V: [Np, Np] input weight (SPD).
         W: [Np, Np] output weight (SPD).
         u_min, u_max: scalar input bounds (the same at every horizon step).
         theta_nom: [ntheta] nominal parameters (centre of the box).
         dtheta_max: [ntheta] half-widths of the parameter box.
-        w: [nw] exogenous inputs the controller's model uses (S_in, I).
+        w: [nw] exogenous inputs the controller's model uses.
         x0: [nx] initial plant state.
+        references: optional ``references(prob, steps) -> (u_ref, y_ref, ...)``
+            giving the problem's default reference sequences of length
+            ``steps + Np`` (static); :func:`~lrmpc_jax.monte_carlo` and
+            :func:`~lrmpc_jax.tune` use it when no references are passed.
     """
 
     model: Model
@@ -57,6 +53,7 @@ class Problem:
     dtheta_max: Any
     w: Any
     x0: Any
+    references: Optional[Callable] = None
 
     # ------------------------------------------------------------------ derived
     @property
@@ -93,7 +90,7 @@ class Problem:
 jax.tree_util.register_dataclass(
     Problem,
     data_fields=["V", "W", "u_min", "u_max", "theta_nom", "dtheta_max", "w", "x0"],
-    meta_fields=["model", "Np", "Ts", "Td"],
+    meta_fields=["model", "Np", "Ts", "Td", "references"],
 )
 
 
@@ -111,6 +108,7 @@ def make_problem(
     dtheta_max,
     w,
     x0,
+    references: Optional[Callable] = None,
 ) -> Problem:
     """Build and validate a :class:`Problem` (raises ``ValueError`` naming the field)."""
     if not isinstance(model, Model):
@@ -120,7 +118,7 @@ def make_problem(
     Np = int(Np)
     for name, val in (("Ts", Ts), ("Td", Td)):
         if not isinstance(val, (int, float, np.floating)) or not np.isfinite(val) or val <= 0:
-            raise ValueError(f"`{name}` must be a positive finite number (days), got {val!r}")
+            raise ValueError(f"`{name}` must be a positive finite number (the model's time unit), got {val!r}")
     ratio = Ts / Td
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ValueError(
@@ -142,65 +140,35 @@ def make_problem(
         _checks.check_array("w", w, (model.nw,))
         _checks.check_array("x0", x0, (model.nx,))
         model.check_state("x0", x0)
-    as_f64 = lambda a: jnp.asarray(a, dtype=jnp.float64)  # noqa: E731
+    if references is not None and not callable(references):
+        raise ValueError(f"`references` must be None or a function (prob, steps) -> (u_ref, y_ref), "
+                         f"got {type(references).__name__}")
+
+    def as_f64(a):
+        return jnp.asarray(a, dtype=jnp.float64)
+
     return Problem(
         model=model,
         Np=Np,
         Ts=float(Ts),
         Td=float(Td),
+        references=references,
         **{k: as_f64(v) for k, v in arrays.items()},
     )
 
 
-def paper_problem(**overrides) -> Problem:
-    """The paper's Droop photobioreactor problem (Tables I-II, SPEC section 1).
+def growth_extremes(prob: Problem):
+    """The two corners of the parameter box at which the output grows fastest / slowest.
 
-    Np = 5, Ts = 10 min, Td = 12 s, V = W = I, D in [0, 1.6], theta_nom of
-    Table I, +-30 % box (``dtheta_max = 0.3 theta_nom``), w = [S_in, I_opt] with
-    I_opt = sqrt(K_sI K_iI) ~ 547.7, x0 = [24.95, 4, 0.05]. Any field can be
-    overridden by keyword, e.g. ``paper_problem(Np=10, Ts=1/72)``.
+    Uses the model's ``theta_increases_output`` signs: the first corner puts every
+    parameter at the bound that increases the output, the second is its mirror
+    image through theta_nom. The RNMPC ``"extremes"`` scenario set.
 
-    Examples:
-        >>> import lrmpc_jax as lj
-        >>> prob = lj.paper_problem()
-        >>> prob.Np, prob.n_sub
-        (5, 50)
-    """
-    Np = overrides.get("Np", 5)
-    Np_ok = isinstance(Np, (int, np.integer)) and not isinstance(Np, bool) and Np >= 1
-    theta_nom = np.asarray(overrides.get("theta_nom", DROOP_THETA_NOM), dtype=np.float64)
-    base = dict(
-        model=DROOP,
-        Np=Np,
-        Ts=TS_PAPER,
-        Td=TD_PAPER,
-        V=np.eye(Np) if Np_ok else None,
-        W=np.eye(Np) if Np_ok else None,
-        u_min=0.0,
-        u_max=1.6,
-        theta_nom=theta_nom,
-        dtheta_max=0.3 * theta_nom,
-        w=np.array([S_IN_PAPER, I_OPT_PAPER]),
-        x0=np.array(X0_PAPER),
-    )
-    unknown = set(overrides) - set(base)
-    if unknown:
-        raise ValueError(f"paper_problem() got unknown field(s) {sorted(unknown)}; known: {sorted(base)}")
-    base.update(overrides)
-    return make_problem(**base)
-
-
-def theta_real(prob: Problem):
-    """The paper's worst-case plant: every parameter at the bound that makes X grow fastest.
-
-    For Droop: [rho_m+, K_s-, mu_bar+, K_Q-, K_sI-, K_iI+].
+    Raises:
+        ValueError: the model defines no ``theta_increases_output`` signs.
     """
     signs = prob.model.theta_increases_output
     if signs is None:
         raise ValueError("the model defines no `theta_increases_output` signs")
-    return prob.theta_nom + jnp.asarray(signs, dtype=jnp.float64) * prob.dtheta_max
-
-
-def theta_mirror(prob: Problem):
-    """The opposite growth extreme: [rho_m-, K_s+, mu_bar-, K_Q+, K_sI+, K_iI-]."""
-    return 2.0 * prob.theta_nom - theta_real(prob)
+    hi = prob.theta_nom + jnp.asarray(signs, dtype=jnp.float64) * prob.dtheta_max
+    return hi, 2.0 * prob.theta_nom - hi

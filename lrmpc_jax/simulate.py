@@ -1,7 +1,7 @@
 """Closed-loop simulation: one ``lax.scan`` over samples, vmappable over runs.
 
 At sample k the controller sees the measured state [y_k, Q_k, S_k] (noisy
-output, the other states exact — SPEC section 1), the reference windows
+output, the other states exact, as in the paper), the reference windows
 ``u_ref[k:k+Np]`` and ``y_ref[k:k+Np]`` (``y_ref[j]`` is the target of the output
 at t_{j+1}, so the window pairs with the predicted Y = [y_{k+1..k+Np}]), and
 its previous solution as a warm start. It predicts with theta_nom and the model's
@@ -14,7 +14,7 @@ its solve is non-finite (see :mod:`lrmpc_jax.controllers.base`); with
 solve did not converge. ``traj.info`` carries every per-sample solution so
 failures are counted, never hidden.
 
-Offset-free tracking (the paper's section 7 proposal, SPEC section 7): with
+Offset-free tracking (the paper's section 7 proposal): with
 ``integral_gain = K_I > 0`` an outer integral action shifts the output
 reference the controller sees by ``K_I * z_k``, where
 ``z_k = z_{k-1} + Ts (y_ref[k-1] - y_k)`` integrates the measured tracking error.
@@ -69,14 +69,6 @@ class Trajectory(NamedTuple):
     info: Any
     y_ref_shift: Any
     x_seen: Any
-
-
-def day_night_light(t, amplitude=280.0, base=None):
-    """The paper's day/night plant light I(t) = 280 max(0, sin(2 pi t))^2 + I_opt (t in days)."""
-    from .problem import I_OPT_PAPER
-
-    base = I_OPT_PAPER if base is None else base
-    return amplitude * jnp.maximum(0.0, jnp.sin(2.0 * jnp.pi * t)) ** 2 + base
 
 
 def _as_sequence(name, v, n):
@@ -221,12 +213,9 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
         x_next = step_sample(model.rhs, x, u, prob.w, theta_plant, prob.Td, prob.n_sub, t0=ts[k], light=light)
         return (x_next, sol, z, u, est), (x_next, u, y, sol, shift, x_meas)
 
-    # the warm start of sample 0: a "previous solution" whose shift is u_ref[0:Np-1]
-    # followed by u_ref[Np-2] (the reference itself, up to its last entry)
-    # (built from the solution's shape only: no extra solve, no extra compilation)
-    shape = jax.eval_shape(lambda c, x_, ur, yr: c.solve_core(x_, ur, yr, None, None), ctrl, x0, U_ref[0], Y_ref[0])
-    warm0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
-    warm0 = warm0._replace(u=jnp.concatenate([u_ref[:1], U_ref[0][:-1]]))
+    # the warm start of sample 0: the controller's own initial "previous solution"
+    # (Controller.init_warm: its shift is the reference window up to its last entry)
+    warm0 = ctrl.init_warm(U_ref[0])
     # rematerialise each sample in reverse mode (tuning): keeps gradient memory O(steps * state)
     # instead of storing every solver intermediate of every sample; no effect on the forward pass
     body = jax.checkpoint(body)

@@ -32,8 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .montecarlo import draw_parameters, noise_keys
-from .references import case1_references
+from .montecarlo import default_references, draw_parameters, noise_keys
+from .problem import growth_extremes
 from .simulate import simulate_core
 
 
@@ -101,8 +101,9 @@ def closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_ref, y_ref, *, steps: 
 
 
 def _check_differentiable(ctrl):
-    if type(ctrl).__name__ == "RNMPC":
-        raise ValueError("RNMPC is not differentiable (min-max solutions are non-smooth); tune NMPC or LRMPC")
+    if not getattr(type(ctrl), "differentiable", False):
+        raise ValueError(f"`ctrl` ({type(ctrl).__name__}) is not differentiable (its `differentiable` flag is "
+                         "False; RNMPC's min-max solutions are non-smooth): tune NMPC or LRMPC")
 
 
 def _objective_impl(params, ctrl, thetas, keys, x0, u_ref, y_ref, rho, noise_std, *, steps, parametrization, light):
@@ -129,7 +130,7 @@ def make_objective(ctrl, key, *, n_runs=8, steps=144, spread=0.3, rho=0.0, noise
     weights_from_params(params_from_weights(prob.V, prob.W, parametrization), prob.Np, parametrization)
     thetas = draw_parameters(prob, key, n_runs, spread)
     keys = noise_keys(key, n_runs)
-    ref = case1_references(prob, steps) if references is None else references
+    ref = default_references(prob, steps) if references is None else references
     args = (ctrl, thetas, keys, prob.x0, jnp.asarray(ref[0]), jnp.asarray(ref[1]), jnp.asarray(rho, jnp.float64),
             jnp.asarray(noise_std, jnp.float64))
     kw = dict(steps=steps, parametrization=parametrization, light=light)
@@ -146,14 +147,15 @@ def make_objective(ctrl, key, *, n_runs=8, steps=144, spread=0.3, rho=0.0, noise
 def tune(ctrl, key, *, n_train: int = 8, n_test: int = 32, steps: int = 144, iterations: int = 30,
          learning_rate: float = 0.05, rho: float = 0.0, spread: float = 0.3, noise_std: float = 0.1,
          parametrization: str = "log-diag", optimizer: Optional[optax.GradientTransformation] = None,
-         progress: bool = True, out: Optional[str] = None) -> TuneResult:
+         progress: bool = True, out: Optional[str] = None, references=None) -> TuneResult:
     """Tune V, W of an NMPC or LRMPC by gradient descent through the closed loop.
 
     Train and held-out Monte-Carlo draws come from independent keys derived from
     ``key``. Each iteration takes one optax step (Adam by default) on the
     training objective; a non-finite gradient is reported in the history and not
     applied. With ``out``, the history (CSV + JSON) and a plot of the loss curve
-    are written there.
+    are written there. ``references``: ``(u_ref, y_ref)`` sequences of length
+    ``steps + Np`` (default: the problem's own ``prob.references``).
 
     Returns:
         :class:`TuneResult`.
@@ -166,9 +168,9 @@ def tune(ctrl, key, *, n_train: int = 8, n_test: int = 32, steps: int = 144, ite
 
     k_train, k_test = jax.random.split(key)
     loss_tr, vg_tr = make_objective(ctrl, k_train, n_runs=n_train, steps=steps, spread=spread, rho=rho,
-                                    noise_std=noise_std, parametrization=parametrization)
+                                    noise_std=noise_std, parametrization=parametrization, references=references)
     loss_te, _ = make_objective(ctrl, k_test, n_runs=n_test, steps=steps, spread=spread, rho=rho,
-                                noise_std=noise_std, parametrization=parametrization)
+                                noise_std=noise_std, parametrization=parametrization, references=references)
     params = params_from_weights(ctrl.prob.V, ctrl.prob.W, parametrization)
     opt = optax.adam(learning_rate) if optimizer is None else optimizer
     state = opt.init(params)
@@ -201,18 +203,18 @@ def tune(ctrl, key, *, n_train: int = 8, n_test: int = 32, steps: int = 144, ite
     tuned = with_weights(ctrl, V, W)
     res = TuneResult(tuned, V, W, params, hist, train_before, train_after, test_before, test_after)
     if out is not None:
-        write_tuning_outputs(res, ctrl, out, steps=steps)
+        write_tuning_outputs(res, ctrl, out, steps=steps, references=references)
     return res
 
 
-def write_tuning_outputs(res: TuneResult, ctrl_before, out: str, *, steps: int = 144):
-    """History CSV/JSON, loss-curve plot and a before/after tracking plot (theta_real, case-1)."""
+def write_tuning_outputs(res: TuneResult, ctrl_before, out: str, *, steps: int = 144, references=None):
+    """History CSV/JSON, loss-curve plot and a before/after tracking plot (on the
+    fastest-growth corner of the box when the model gives its signs, else theta_nom;
+    with ``references`` or the problem's default references)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .problem import theta_real
 
     os.makedirs(out, exist_ok=True)
     h = res.history
@@ -237,14 +239,16 @@ def write_tuning_outputs(res: TuneResult, ctrl_before, out: str, *, steps: int =
     fig.savefig(os.path.join(out, "tune_loss.png"), dpi=120)
     plt.close(fig)
     prob = ctrl_before.prob
-    ref = case1_references(prob, steps)
+    u_ref, y_ref = (default_references(prob, steps) if references is None else references)[:2]
+    theta_plot = growth_extremes(prob)[0] if prob.model.theta_increases_output is not None else prob.theta_nom
     fig, ax = plt.subplots(figsize=(7, 4))
     for label, c in (("before", ctrl_before), ("after", res.ctrl)):
-        tr = simulate_core(c, prob.x0, ref.u_ref, ref.y_ref, theta_real(prob), jax.random.PRNGKey(0),
+        tr = simulate_core(c, prob.x0, jnp.asarray(u_ref), jnp.asarray(y_ref), theta_plot, jax.random.PRNGKey(0),
                            jnp.asarray(0.1), steps=steps)
-        ax.plot(np.asarray(tr.t[1:]), np.asarray(tr.x[1:, 0]), label=f"X {label}")
-    ax.plot(np.asarray(ref.t[:steps]) + prob.Ts, np.asarray(ref.y_ref[:steps]), "k--", label="X_ref")
-    ax.set(xlabel="t [d]", ylabel="X", title="tracking before/after tuning (θ_real plant)")
+        ax.plot(np.asarray(tr.t[1:]), np.asarray(jax.vmap(prob.model.output)(tr.x[1:])), label=label)
+    t_ref = prob.Ts * np.arange(1, steps + 1)
+    ax.plot(t_ref, np.asarray(y_ref[:steps]), "k--", label="reference")
+    ax.set(xlabel="t", ylabel="output", title="tracking before/after tuning (fastest-growth plant)")
     ax.legend()
     fig.tight_layout()
     fig.savefig(os.path.join(out, "tune_tracking.png"), dpi=120)

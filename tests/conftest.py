@@ -14,10 +14,21 @@ if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
-import lrmpc_jax  # noqa: E402,F401  (enables x64 too)
-
-
 import pytest  # noqa: E402
+
+import lrmpc_jax as lj  # noqa: E402  (enables x64 too)
+
+
+@pytest.fixture(scope="session")
+def prob():
+    """The paper's problem (Tables I-II), shared by every test module."""
+    return lj.paper_problem()
+
+
+@pytest.fixture(scope="session")
+def case1(prob):
+    """The case-1 references of 144 samples (the paper's scenario 1)."""
+    return lj.case1_references(prob, steps=144)
 
 
 @pytest.fixture(autouse=True, scope="module")

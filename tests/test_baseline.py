@@ -1,4 +1,4 @@
-"""The scipy baseline (lrmpc_jax.baselines.scipy_baseline) against the JAX controllers.
+"""The scipy baseline (lrmpc_jax.cases.droop.scipy_baseline) against the JAX controllers.
 
 The baseline shares no code with the JAX package (numpy RK4, finite-difference
 Jacobians, scipy.optimize), so agreement here means a timing comparison of the
@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import lrmpc_jax as lj  # noqa: E402
-from lrmpc_jax.baselines import scipy_baseline as sb  # noqa: E402
+from lrmpc_jax.cases.droop import scipy_baseline as sb  # noqa: E402
 
 try:  # tests/ as a package or as a plain directory on sys.path
     from . import reference_rrls as ref  # noqa: E402
@@ -36,11 +36,6 @@ VALUE_RTOL = 1e-6
 # the tail; bounds are active in some (u = 1.6 around k = 100).
 INSTANCES = [(0, -0.30, 4.00), (28, 0.25, 4.05), (60, -0.10, 3.95), (100, 0.35, 4.00), (115, 0.15, 4.02)]
 IDS = [f"k{k}" for k, _, _ in INSTANCES]
-
-
-@pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
 
 
 @pytest.fixture(scope="module")

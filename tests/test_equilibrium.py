@@ -17,11 +17,6 @@ except ImportError:
     import helpers  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
-
-
 def _thetas(prob):
     return {"nom": np.asarray(prob.theta_nom), "real": np.asarray(lj.theta_real(prob)),
             "mirror": np.asarray(lj.theta_mirror(prob))}

@@ -29,11 +29,6 @@ BAD_STATES = {
 
 
 @pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
-
-
-@pytest.fixture(scope="module")
 def ctrl(prob):
     return lj.NMPC(prob)
 
@@ -186,34 +181,6 @@ def test_equilibrium_rejects_other_models():
                         theta_nom=np.ones(1), dtheta_max=np.zeros(1), w=np.zeros(1), x0=np.zeros(1))
     with pytest.raises(ValueError, match="Droop"):
         lj.equilibrium(p, 1.0)
-
-
-# ---------------------------------------------------------------- NMPC.solve
-
-
-@pytest.mark.parametrize("case", list(BAD_STATES))
-def test_nmpc_solve_rejects_bad_state(ctrl, case):
-    x, detail = BAD_STATES[case]
-    _raises(lambda: ctrl.solve(x, np.full(5, 0.7), np.full(5, 25.0)), "x", detail)
-
-
-SOLVE_BAD = [
-    ("u_ref", dict(u_ref=np.full(6, 0.7)), "shape"),
-    ("u_ref", dict(u_ref=np.array([0.7, NAN, 0.7, 0.7, 0.7])), "finite"),
-    ("y_ref", dict(y_ref=np.full(4, 25.0)), "shape"),
-    ("y_ref", dict(y_ref=np.full(5, INF)), "finite"),
-    ("y_ref", dict(y_ref=25.0), "shape"),
-    ("w", dict(w=np.array([100.0, 547.7, 0.0])), "shape"),
-    ("w", dict(w=np.array([INF, 547.7])), "finite"),
-    ("warm", dict(warm=np.full(3, 0.7)), "shape"),
-    ("warm", dict(warm=np.array([0.7, 0.7, 0.7, 0.7, NAN])), "finite"),
-]
-
-
-@pytest.mark.parametrize("name, kwargs, detail", SOLVE_BAD, ids=[f"{p[0]}-{i}" for i, p in enumerate(SOLVE_BAD)])
-def test_nmpc_solve_rejects(ctrl, name, kwargs, detail):
-    args = {"u_ref": np.full(5, 0.7), "y_ref": np.full(5, 25.0), "w": None, "warm": None, **kwargs}
-    _raises(lambda: ctrl.solve(X_OK, args["u_ref"], args["y_ref"], w=args["w"], warm=args["warm"]), name, detail)
 
 
 # ---------------------------------------------------------------- simulate

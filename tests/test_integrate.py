@@ -27,11 +27,6 @@ except ImportError:
 
 
 @pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
-
-
-@pytest.fixture(scope="module")
 def sample_fn(prob):
     """Jitted one-sample map of the paper's problem (u, theta, w traced)."""
 

@@ -50,11 +50,6 @@ SAMPLE_K = HARD_K + (13, 86) + INTERIOR_K
 
 
 @pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
-
-
-@pytest.fixture(scope="module")
 def ctrl(prob):
     return lj.LRMPC(prob)
 
@@ -443,7 +438,7 @@ def test_ellipsoid_runs_and_differs(ellipsoid_batch, ball_batch):
 def test_searches_agree(prob, batch, ball_batch, search, iterations):
     """The default secant search, the paper's golden section and the parallel grid
     find the same lambda* on the closed-loop states (hard and interior cases)."""
-    other = _vsolve(lj.LRMPC(prob, search=search, iterations=iterations), batch)
+    other = _vsolve(lj.LRMPC(prob, search=search, maxiter=iterations), batch)
     np.testing.assert_allclose(np.asarray(other.u), np.asarray(ball_batch.u), rtol=0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(other.value), np.asarray(ball_batch.value), rtol=1e-9)
     np.testing.assert_array_equal(np.asarray(other.hard_case), np.asarray(ball_batch.hard_case))
@@ -473,44 +468,7 @@ def test_simulate_vmap_over_keys(prob, ctrl, refs1, scen1):
 
 
 @pytest.mark.parametrize("kwargs", [dict(uncertainty="box"), dict(uncertainty=""), dict(gamma=-1.0),
-                                    dict(gamma=float("nan")), dict(search="newton"), dict(iterations=0)])
+                                    dict(gamma=float("nan")), dict(search="newton"), dict(maxiter=0)])
 def test_bad_options_raise(prob, kwargs):
     with pytest.raises(ValueError):
         lj.LRMPC(prob, **kwargs)
-
-
-def _bad_solve_args(prob, name):
-    x, u, y = np.asarray(prob.x0).copy(), np.full(5, 0.71), np.full(5, 25.0)
-    w = None
-    if name == "x_shape":
-        x = x[:2]
-    elif name == "x_nan":
-        x[1] = np.nan
-    elif name == "x_negative":
-        x[0] = -1.0
-    elif name == "u_ref_shape":
-        u = u[:4]
-    elif name == "u_ref_nan":
-        u[2] = np.nan
-    elif name == "y_ref_shape":
-        y = np.full(6, 25.0)
-    elif name == "y_ref_inf":
-        y[0] = np.inf
-    elif name == "w_shape":
-        w = np.ones(3)
-    else:
-        raise AssertionError(name)
-    return x, u, y, w
-
-
-@pytest.mark.parametrize("name", ["x_shape", "x_nan", "x_negative", "u_ref_shape", "u_ref_nan",
-                                  "y_ref_shape", "y_ref_inf", "w_shape"])
-def test_bad_solve_input_raises(prob, ctrl, name):
-    x, u, y, w = _bad_solve_args(prob, name)
-    with pytest.raises(ValueError):
-        ctrl.solve(x, u, y, w)
-
-
-def test_bad_warm_raises(prob, ctrl):
-    with pytest.raises(ValueError):
-        ctrl.solve(prob.x0, np.full(5, 0.71), np.full(5, 25.0), warm=np.ones(4))

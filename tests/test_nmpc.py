@@ -35,11 +35,6 @@ COST_RTOL = 1e-8
 
 
 @pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
-
-
-@pytest.fixture(scope="module")
 def ctrl(prob):
     return lj.NMPC(prob)
 

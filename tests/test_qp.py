@@ -260,7 +260,7 @@ def test_vmap_over_a_batch_equals_loop():
 def test_failure_cases_under_jit_report_status():
     """Inside jit no check runs: a singular P (a linear direction) still gives the exact
     minimiser, a NaN in the data gives status NONFINITE and a finite z in the box."""
-    core = jax.jit(importlib.import_module("lrmpc_jax.qp").solve_box_qp_core)
+    core = jax.jit(importlib.import_module("lrmpc_jax.solvers.qp").solve_box_qp_core)
     lo, hi = -jnp.ones(2), jnp.ones(2)
     # min 1/2 z0^2 + 0.5 z0 + z1 on the box: z = (-0.5, -1)
     sol = core(jnp.diag(jnp.array([1.0, 0.0])), jnp.array([0.5, 1.0]), lo, hi)

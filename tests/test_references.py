@@ -1,4 +1,4 @@
-"""Reference generators (lrmpc_jax.references) against independent numpy/scipy.
+"""Reference generators (lrmpc_jax.cases.droop.references) against independent numpy/scipy.
 
 Alignment (module docstring of references.py): sequences have length
 steps + Np; u_ref[j] is the input over [t_j, t_{j+1}) and y_ref[j] the target of
@@ -23,11 +23,6 @@ try:
     from . import helpers  # noqa: E402
 except ImportError:
     import helpers  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ import sys
 
 import pytest
 
-from lrmpc_jax import reproduce as R
+from lrmpc_jax.app import reproduce as R
 
 FIGURES = ["fig1_tracking_X.png", "fig8_integral_action_X.png"]
 TABLES = ["table3_timing", "table4_montecarlo", "light_disturbance", "offset_free_integral_action",
@@ -27,7 +27,7 @@ def run(tmp_path_factory):
     """The command-line entry point, as a user runs it, in its own process (its compilations do not
     pile up in the test session's process)."""
     out = tmp_path_factory.mktemp("reproduce")
-    cmd = [sys.executable, "-m", "lrmpc_jax.cli", "reproduce", "--quick", "--no-progress", "--out", str(out)]
+    cmd = [sys.executable, "-m", "lrmpc_jax.app.cli", "reproduce", "--quick", "--no-progress", "--out", str(out)]
     env = {k: v for k, v in os.environ.items() if k != "LRMPC_CACHE_DIR"}
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]

@@ -24,7 +24,8 @@ from scipy.optimize import minimize  # noqa: E402
 import lrmpc_jax as lj  # noqa: E402
 from lrmpc_jax import _results as RES  # noqa: E402
 from lrmpc_jax.controllers import base  # noqa: E402
-from lrmpc_jax.controllers.rnmpc import RNMPC, minimax_qp, scenario_set  # noqa: E402
+from lrmpc_jax.controllers.rnmpc import RNMPC, scenario_set
+from lrmpc_jax.solvers.minimax_qp import minimax_qp  # noqa: E402
 
 try:  # tests/ as a package or as a plain directory on sys.path
     from .helpers import droop_horizon_costs, droop_numpy, rk4_numpy  # noqa: E402

@@ -1,4 +1,4 @@
-"""Tests of lrmpc_jax.rrls against the independent reference tests/reference_rrls.py.
+"""Tests of lrmpc_jax.solvers.rrls against the independent reference tests/reference_rrls.py.
 
     min_{lo <= z <= hi} max_{||xi||_2 <= gamma} ||z||_V^2 + ||A z - b + C xi||_W^2
     lj.rrls(A, b, C, V, W, gamma, lo, hi) -> (z, lam, value)

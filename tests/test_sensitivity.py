@@ -27,11 +27,6 @@ FD_RTOL = 1e-6
 
 
 @pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
-
-
-@pytest.fixture(scope="module")
 def predict_jit(prob):
     return jax.jit(lambda x, u, theta, w: lj.predict(prob, x, u, theta=theta, w=w))
 

@@ -38,11 +38,6 @@ HOUR = 6  # samples
 
 
 @pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
-
-
-@pytest.fixture(scope="module")
 def ctrl(prob):
     return lj.NMPC(prob)
 

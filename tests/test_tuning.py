@@ -6,15 +6,11 @@ import numpy as np
 import pytest
 
 import lrmpc_jax as lj
-from lrmpc_jax.qp import solve_box_qp
+from lrmpc_jax.solvers.qp import solve_box_qp
+from lrmpc_jax.montecarlo import draw_parameters, noise_keys
 from lrmpc_jax.tuning import make_objective, params_from_weights, weights_from_params
 
 STEPS, RUNS = 24, 8
-
-
-@pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
 
 
 def _params(prob):
@@ -41,12 +37,25 @@ def test_closed_loop_gradient_matches_central_differences(prob, kind):
     np.testing.assert_allclose(gflat, fd, rtol=1e-4, atol=1e-4 * scale)
 
 
-def test_objective_is_deterministic_for_fixed_keys(prob):
-    loss, _ = make_objective(lj.LRMPC(prob), jax.random.PRNGKey(1), n_runs=2, steps=6)
+def test_objective_matches_separate_closed_loops(prob):
+    """The tuning objective at the current weights equals the same cost computed from
+    separate ``lj.simulate`` runs on the same draws and noise keys (another code path:
+    one public simulate call per run, numpy averaging); another key gives other draws."""
+    ctrl = lj.LRMPC(prob)
+    key, n_runs, steps, rho = jax.random.PRNGKey(1), 2, 6, 0.1
+    loss, _ = make_objective(ctrl, key, n_runs=n_runs, steps=steps, rho=rho)
     p = params_from_weights(prob.V, prob.W)
-    assert float(loss(p)) == float(loss(p))
-    loss2, _ = make_objective(lj.LRMPC(prob), jax.random.PRNGKey(1), n_runs=2, steps=6)
-    assert float(loss2(p)) == float(loss(p))
+    thetas = draw_parameters(prob, key, n_runs, 0.3)
+    keys = noise_keys(key, n_runs)
+    ref = lj.case1_references(prob, steps=steps)
+    costs = []
+    for th, k in zip(np.asarray(thetas), keys):
+        tr = lj.simulate(ctrl, prob.x0, ref.u_ref, ref.y_ref, steps=steps, theta_plant=th, key=k, noise_std=0.1)
+        e, du = np.asarray(tr.error), np.asarray(tr.u) - np.asarray(tr.u_ref)
+        costs.append(np.mean(e ** 2) + rho * np.mean(du ** 2))
+    np.testing.assert_allclose(float(loss(p)), np.mean(costs), rtol=1e-12)
+    other, _ = make_objective(ctrl, jax.random.PRNGKey(2), n_runs=n_runs, steps=steps, rho=rho)
+    assert abs(float(other(p)) - float(loss(p))) > 1e-9 * abs(float(loss(p)))
 
 
 def test_parametrizations_roundtrip(prob):

@@ -1,23 +1,55 @@
-"""Shared controller machinery: warm starts, input checks, the safe fallback.
+"""The controller contract, shared by every MPC controller of the package.
 
-Every MPC controller is an immutable pytree (problem data traced, options
-static) with::
+Every controller is an immutable pytree (problem data traced, options static)
+deriving from :class:`Controller`, and provides:
 
-    solve(x, u_ref, y_ref, w=None, warm=None) -> <Name>Solution
+``solve_core(x, u_ref, y_ref, w, warm) -> Solution``
+    the jittable, vmappable solve (no input checks; status codes instead of
+    exceptions);
+``solve(x, u_ref, y_ref, w=None, warm=None)``
+    the same behind the public-boundary checks (a ``ValueError`` naming the
+    argument), jitted;
+``init_warm(u_ref) -> Solution``
+    the "previous solution" a closed loop starts from (no solve: built from the
+    reference, see below); the simulator passes it as ``warm`` at sample 0;
+``differentiable``
+    a class-level flag: whether gradients of ``solve_core`` with respect to the
+    problem data (weights, state, references) are meaningful (tuning reads it).
 
-``solve`` is pure and jit/vmap-able: it validates concrete inputs at the public
-boundary and then calls the jitted ``solve_core``. ``warm`` may be ``None``
-(start from the clipped ``u_ref``), an [Np] input sequence used as given, or the
-previous sample's solution, which is shifted one sample (Remark 3 of the paper:
-u_{k+1..k+Np-1} of the previous optimum, the last entry repeated).
+The solution pytree of every controller starts with the same six fields, in
+this order and with the same meaning:
+
+* ``u`` [Np]: the input sequence, always finite and inside [u_min, u_max];
+* ``value``: the cost the controller minimised at ``u`` (NMPC: the nominal
+  tracking cost; RNMPC: the worst-case scenario cost; LRMPC: the robust min-max
+  value of the linearised problem);
+* ``converged``: the method met its tolerance (and nothing failed);
+* ``status``: an int32 code of :mod:`lrmpc_jax._results`;
+* ``fallback``: the safe input was applied (below);
+* ``iterations``: outer iterations of the controller's method (NMPC: Gauss-Newton
+  SQP iterations; RNMPC: minimax SQP iterations; LRMPC: evaluations of the
+  bilevel objective J(lambda) by the lambda search, each one box QP).
+
+followed by controller-specific fields. ``warm`` may be ``None`` (start from the
+clipped ``u_ref``), an [Np] input sequence used as given, or a previous
+solution, which is shifted one sample (Remark 3 of the paper: u_{k+1..k+Np-1} of
+the previous optimum, the last entry repeated).
 
 Safe fallback (documented contract): when a solve produces a non-finite value,
 the controller returns ``u = clip(u_ref)``, sets ``fallback=True`` and reports
 ``status == RESULTS.NONFINITE``; ``u`` is therefore always finite and inside the
 bounds.
+
+Options shared by the controllers have one name and meaning: ``maxiter`` (the
+outer iteration limit of ``iterations`` above) and ``tol`` (the relative
+stopping tolerance of the outer method), validated by :func:`check_options`.
 """
 
 from __future__ import annotations
+
+import abc
+import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +57,9 @@ import numpy as np
 
 from .. import _checks
 from ..sensitivity import check_mpc_inputs
+
+#: the fields every controller solution starts with, in this order
+COMMON_FIELDS = ("u", "value", "converged", "status", "fallback", "iterations")
 
 
 def shift(u):
@@ -43,11 +78,56 @@ def warm_u(warm, u_ref, u_min, u_max):
     return jnp.clip(u0, u_min, u_max)
 
 
-class ControllerMixin:
-    """``solve`` with checks; subclasses implement ``solve_core(x, u_ref, y_ref, w, warm)``."""
+def warm_from_reference(u_ref):
+    """The input sequence of :meth:`Controller.init_warm`: ``[u_ref[0], u_ref[0..Np-2]]``.
+
+    Shifting it (as every warm start does) gives ``[u_ref[0..Np-2], u_ref[Np-2]]``:
+    the reference window itself up to its last entry, i.e. the solution the loop
+    would have had one sample earlier had it followed the reference.
+    """
+    u_ref = jnp.asarray(u_ref, jnp.float64)
+    return jnp.concatenate([u_ref[:1], u_ref[:-1]])
+
+
+def check_options(obj, *, ints=("maxiter",), positives=("tol",)) -> None:
+    """Validate the shared options of a controller (``ValueError`` naming the option).
+
+    ``ints``: attributes that must be integers >= 1 (``None`` allowed where the
+    controller documents a default); ``positives``: finite numbers > 0.
+    """
+    for name in ints:
+        v = getattr(obj, name, None)
+        if v is None:
+            continue
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
+    for name in positives:
+        v = getattr(obj, name, None)
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (math.isfinite(v) and v > 0):
+            raise ValueError(f"`{name}` must be a finite number > 0, got {v!r}")
+
+
+class Controller(abc.ABC):
+    """Abstract base of the MPC controllers (see the module docstring for the contract)."""
+
+    #: whether gradients through ``solve_core`` are meaningful (tuning requires it)
+    differentiable: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def solve_core(self, x, u_ref, y_ref, w=None, warm=None):
+        """The jittable solve: ``x`` [nx], ``u_ref`` [Np], ``y_ref`` [Np], ``w`` [nw] or None,
+        ``warm`` as in the module docstring. Returns the controller's solution pytree."""
+
+    @abc.abstractmethod
+    def init_warm(self, u_ref):
+        """A solution pytree to pass as ``warm`` at a loop's first sample (no solve):
+        its ``u`` is :func:`warm_from_reference` ``(u_ref)``, every other field a
+        documented neutral value."""
 
     def solve(self, x, u_ref, y_ref, w=None, warm=None):
-        """Solve the MPC problem at state ``x``.
+        """Solve the MPC problem at state ``x`` (checked, jitted).
 
         Args:
             x: [nx] current (measured) state.
@@ -58,6 +138,9 @@ class ControllerMixin:
 
         Returns:
             the controller's solution pytree (``u`` [Np], ``converged``, ...).
+
+        Raises:
+            ValueError: an argument of the wrong shape, non-finite, or a non-physical state.
         """
         prob = self.prob
         check_mpc_inputs(prob, x, u_ref, y_ref, w)
@@ -65,9 +148,15 @@ class ControllerMixin:
             _checks.check_array("warm", warm, (prob.Np,))
         return _jit_solve(self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm)
 
-    def init_warm(self, u_ref):
-        """Initial warm-start for a closed loop (the clipped reference)."""
-        return jnp.clip(u_ref, self.prob.u_min, self.prob.u_max)
+    def _common(self, u, value, converged, status, fallback, iterations):
+        """The six common fields as a dict (type-normalised)."""
+        return dict(u=u, value=jnp.asarray(value, jnp.float64), converged=jnp.asarray(converged, bool),
+                    status=jnp.asarray(status, jnp.int32), fallback=jnp.asarray(fallback, bool),
+                    iterations=jnp.asarray(iterations, jnp.int32))
+
+
+#: kept for code written against the first releases
+ControllerMixin = Controller
 
 
 def _f64(a):

@@ -1,4 +1,4 @@
-"""LRMPC: the paper's linearized min-max robust MPC (section 5, SPEC section 3).
+"""LRMPC: the paper's linearized min-max robust MPC (its section 5).
 
 At each sample the prediction is linearised in (u, theta) around
 (u_ref, theta_nom) with ``jax.jacfwd`` (the state stays nonlinear)::
@@ -6,10 +6,10 @@ At each sample the prediction is linearised in (u, theta) around
     Y ~ G_nom + G_theta dtheta + G_u (u - u_ref)
 
 and the min-max over the parameter set becomes the robust regularised least
-squares problem solved by :func:`lrmpc_jax.rrls.rrls_core` with
+squares problem solved by :func:`lrmpc_jax.solvers.rrls.rrls_core` with
 z = u - u_ref, A = G_u, b = y_ref - G_nom, bounds u_min - u_ref <= z <= u_max - u_ref.
 
-Uncertainty sets (SPEC note iii):
+Uncertainty sets:
     "ball" (the paper's): C = G_theta, ||dtheta||_2 <= gamma = ||dtheta_max||_2 (raw units).
     "ellipsoid": C = G_theta diag(dtheta_max), ||gamma_vec|| <= gamma with gamma = 1
         (the ellipsoid inscribed in the box; pass ``gamma=sqrt(ntheta)`` for the
@@ -20,49 +20,63 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple, Optional
+from typing import ClassVar, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
 from .. import _results as RES
 from ..problem import Problem
-from ..rrls import SEARCHES, rrls_core
+from ..solvers.rrls import SEARCHES, rrls_core
 from ..sensitivity import linearize_core
-from .base import ControllerMixin, fallback, warm_u
+from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
 
 class LRMPCSolution(NamedTuple):
-    """Attributes: u [Np]; converged; value (robust min-max value of the linearised
-    problem); lam (lambda*); lam_min; hard_case (lambda* = lambda_min^+);
-    iterations (J(lambda) evaluations); qp_iterations (final QP); status; fallback."""
+    """Solution of :class:`LRMPC`.
+
+    Attributes:
+        u: [Np] input sequence, inside [u_min, u_max].
+        value: the robust min-max value J(lambda*) of the linearised problem.
+        converged: the lambda search and the final box QP converged.
+        status: int32 code of :mod:`lrmpc_jax._results`.
+        fallback: the safe input clip(u_ref) was applied (non-finite solve).
+        iterations: evaluations of J(lambda) (one box QP each) by the lambda search,
+            including the bracket ends and the final solve.
+        lam: lambda*.
+        lam_min: lambda_min = ||C'WC||_2.
+        hard_case: lambda* = lambda_min^+ (the search was skipped).
+        final_qp_iterations: active-set iterations of the final box QP.
+    """
 
     u: jax.Array
-    converged: jax.Array
     value: jax.Array
+    converged: jax.Array
+    status: jax.Array
+    fallback: jax.Array
+    iterations: jax.Array
     lam: jax.Array
     lam_min: jax.Array
     hard_case: jax.Array
-    iterations: jax.Array
-    qp_iterations: jax.Array
-    status: jax.Array
-    fallback: jax.Array
+    final_qp_iterations: jax.Array
 
 
 _UNCERTAINTY = ("ball", "ellipsoid")
 
 
 @dataclasses.dataclass(frozen=True)
-class LRMPC(ControllerMixin):
+class LRMPC(Controller):
     """Linearized min-max robust MPC (paper section 5).
 
     Args:
         prob: the :class:`~lrmpc_jax.problem.Problem`.
         uncertainty: "ball" (paper, raw parameter units) or "ellipsoid" (scaled by dtheta_max).
         gamma: ball radius; default ||dtheta_max|| for "ball", 1 for "ellipsoid".
-        iterations: search iterations; default 40 for "secant" (an upper limit:
-            it stops at convergence, typically after 2-8) and "golden" (a fixed
+        maxiter: lambda-search iterations; default 40 for "secant" (an upper limit:
+            it stops at convergence, typically after a few) and "golden" (a fixed
             count, one J evaluation each), 12 for "grid" (8 evaluations each).
+        tol: relative tolerance of the secant search on lambda (the golden and grid
+            searches run their fixed counts).
         search: "secant" (default: safeguarded secant/Illinois on the optimality
             condition dJ/dlambda = 0), "golden" (the paper's golden-section search
             on log(lambda - lambda_min)) or "grid" (parallel candidates); see
@@ -80,9 +94,12 @@ class LRMPC(ControllerMixin):
     prob: Problem
     uncertainty: str = "ball"
     gamma: Optional[float] = None
-    iterations: Optional[int] = None
+    maxiter: Optional[int] = None
     search: str = "secant"
     warm_qp: bool = True
+    tol: float = 1e-12
+
+    differentiable: ClassVar[bool] = True
 
     def __post_init__(self):
         if self.uncertainty not in _UNCERTAINTY:
@@ -91,14 +108,20 @@ class LRMPC(ControllerMixin):
             raise ValueError(f"`search` must be one of {SEARCHES}, got {self.search!r}")
         if self.gamma is not None and not (math.isfinite(self.gamma) and self.gamma >= 0):
             raise ValueError(f"`gamma` must be a finite number >= 0, got {self.gamma!r}")
-        if self.iterations is not None and (not isinstance(self.iterations, int) or self.iterations < 1):
-            raise ValueError(f"`iterations` must be an integer >= 1, got {self.iterations!r}")
+        check_options(self)
 
     @property
     def n_iterations(self) -> int:
-        if self.iterations is not None:
-            return self.iterations
+        """The lambda-search iteration limit in use (``maxiter`` or its default)."""
+        if self.maxiter is not None:
+            return self.maxiter
         return 12 if self.search == "grid" else 40
+
+    def init_warm(self, u_ref):
+        zero = jnp.asarray(0, jnp.int32)
+        nan = jnp.asarray(jnp.nan)
+        return LRMPCSolution(**self._common(warm_from_reference(u_ref), jnp.inf, False, RES.SUCCESSFUL, False, 0),
+                             lam=nan, lam_min=nan, hard_case=jnp.asarray(False), final_qp_iterations=zero)
 
     def robust_data(self, G_theta):
         """(C, gamma) of the uncertainty set."""
@@ -119,14 +142,14 @@ class LRMPC(ControllerMixin):
         hi = prob.u_max - u_ref
         z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max) - u_ref if self.warm_qp else None
         r = rrls_core(G_u, y_ref - G_nom, C, prob.V, prob.W, gamma, lo, hi, z0,
-                      iterations=self.n_iterations, search=self.search)
+                      iterations=self.n_iterations, search=self.search, tol=self.tol)
         ok = jnp.all(jnp.isfinite(r.z)) & jnp.isfinite(r.value)
         u = fallback(ok, jnp.clip(u_ref + r.z, prob.u_min, prob.u_max), u_ref, prob.u_min, prob.u_max)
-        status = jnp.where(ok, r.status, RES.NONFINITE).astype(jnp.int32)
-        return LRMPCSolution(u, r.converged & ok, r.value, r.lam, r.lam_min, r.hard_case, r.evaluations,
-                             r.qp_iterations, status, ~ok)
+        status = RES.select((~ok, RES.NONFINITE), default=r.status)
+        return LRMPCSolution(**self._common(u, r.value, r.converged & ok, status, ~ok, r.evaluations),
+                             lam=r.lam, lam_min=r.lam_min, hard_case=r.hard_case, final_qp_iterations=r.qp_iterations)
 
 
 jax.tree_util.register_dataclass(
-    LRMPC, data_fields=["prob"], meta_fields=["uncertainty", "gamma", "iterations", "search", "warm_qp"]
+    LRMPC, data_fields=["prob"], meta_fields=["uncertainty", "gamma", "maxiter", "search", "warm_qp", "tol"]
 )

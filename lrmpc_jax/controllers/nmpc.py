@@ -3,8 +3,9 @@
     min_{u_min <= u <= u_max}  ||u - u_ref||_V^2 + ||Y(x_k, u, theta_nom) - y_ref||_W^2
 
 Each iteration linearises Y at the current u with ``jax.jacfwd``, solves the
-Gauss-Newton box QP in the step d (:func:`lrmpc_jax.qp.solve_box_qp_core`) and
-backtracks on the true cost (Armijo). A fixed point of the iteration is a KKT
+Gauss-Newton box QP in the step d (:func:`lrmpc_jax.solvers.qp.solve_box_qp_core`)
+and backtracks on the true cost (Armijo), in the SQP driver shared with the
+RNMPC (:mod:`lrmpc_jax.solvers.sqp`). A fixed point of the iteration is a KKT
 point of the nonlinear problem; it stops when the step or the projected
 gradient is below tolerance.
 """
@@ -12,34 +13,44 @@ gradient is below tolerance.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 
 from .. import _results as RES
 from ..integrate import predict
 from ..problem import Problem
-from ..qp import solve_box_qp_core
 from ..sensitivity import chain_sensitivities, jacobians_along, substep_states
-from ..implicit import implicit_box_argmin
-from .base import ControllerMixin, fallback, warm_u
+from ..solvers.implicit import implicit_box_argmin
+from ..solvers.qp import solve_box_qp_core
+from ..solvers.sqp import Step, sqp
+from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
 
 class NMPCSolution(NamedTuple):
-    """Attributes: u [Np]; converged; value (cost at u); iterations (Gauss-Newton);
-    qp_iterations (total active-set iterations); kkt_error (projected gradient);
-    status (int32, :mod:`lrmpc_jax._results`); fallback (safe input applied)."""
+    """Solution of :class:`NMPC`.
+
+    Attributes:
+        u: [Np] input sequence, inside [u_min, u_max].
+        value: the nominal tracking cost Pi(x, u, theta_nom) at ``u``.
+        converged: the Gauss-Newton SQP met its tolerance.
+        status: int32 code of :mod:`lrmpc_jax._results`.
+        fallback: the safe input clip(u_ref) was applied (non-finite solve).
+        iterations: Gauss-Newton SQP iterations.
+        qp_iterations: active-set iterations of the box QPs, summed over the iterations.
+        projected_gradient: inf-norm of u - clip(u - grad Pi) at the last
+            linearisation point (0 at a KKT point).
+    """
 
     u: jax.Array
-    converged: jax.Array
     value: jax.Array
-    iterations: jax.Array
-    qp_iterations: jax.Array
-    kkt_error: jax.Array
+    converged: jax.Array
     status: jax.Array
     fallback: jax.Array
+    iterations: jax.Array
+    qp_iterations: jax.Array
+    projected_gradient: jax.Array
 
 
 def tracking_cost(prob, x, u, u_ref, y_ref, w, theta=None):
@@ -49,74 +60,35 @@ def tracking_cost(prob, x, u, u_ref, y_ref, w, theta=None):
     return e @ prob.V @ e + r @ prob.W @ r
 
 
-def gauss_newton_sqp(prob, evaluate, model, x, u0, *, maxiter, tol):
-    """Generic Gauss-Newton SQP on a box, shared by NMPC (and usable by others).
+def gauss_newton_step(model, lo, hi, tol):
+    """The NMPC subproblem for :func:`lrmpc_jax.solvers.sqp.sqp`.
 
-    ``evaluate(u) -> (cost, aux)``: the true cost at u and whatever the rollout
-    behind it produced (a pytree, e.g. the recorded substep states);
-    ``model(u, aux) -> (g, H)``: the cost gradient and a PSD Gauss-Newton
-    Hessian at u, from that aux. The line search's accepted trial point is the
-    next iterate, so its aux is carried over and each iteration integrates the
-    model only in the line search (one rollout per iteration when the full step
-    is accepted, the usual case).
+    ``model(u, aux) -> (g, H)`` gives the cost gradient and the (PSD)
+    Gauss-Newton Hessian at u from the rollout data ``aux``; the step solves the
+    box QP ``min g'd + 1/2 d'H d, lo - u <= d <= hi - u`` exactly
+    (:func:`lrmpc_jax.solvers.qp.solve_box_qp_core`). The cost carries rounding
+    noise of ~1e-13 relative (Np * n_sub RK4 steps): below a predicted decrease
+    of 1e-12 relative the step is not resolvable, it is taken in full and the
+    iteration stops (the local model is accurate that close). Stops on a step
+    or a projected gradient below ``tol`` (relative).
     """
-    lo, hi = prob.u_min, prob.u_max
-    Np = prob.Np
 
-    class S(NamedTuple):
-        u: jax.Array
-        cost: jax.Array
-        aux: object
-        it: jax.Array
-        qp_it: jax.Array
-        done: jax.Array
-        kkt: jax.Array
-        ls_failed: jax.Array
-
-    def body(s):
-        c = s.cost
-        g, H = model(s.u, s.aux)
-        kkt = jnp.max(jnp.abs(s.u - jnp.clip(s.u - g, lo, hi)))
-        qp = solve_box_qp_core(H, g, lo - s.u, hi - s.u, z0=jnp.zeros(Np))
+    def step(u, c, aux, carry):
+        g, H = model(u, aux)
+        kkt = jnp.max(jnp.abs(u - jnp.clip(u - g, lo, hi)))
+        qp = solve_box_qp_core(H, g, lo - u, hi - u, z0=jnp.zeros_like(u))
         d = qp.z
-        slope = g @ d
+        dec = -(g @ d)
+        resolvable = dec > 1e-12 * (1.0 + jnp.abs(c))
+        small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(u)))
+        stop = small | ~resolvable | (kkt <= tol * (1.0 + jnp.abs(g).max()))
+        return Step(d, jnp.clip(u + d, lo, hi), dec, resolvable, stop, qp.converged, qp.iterations, kkt, carry)
 
-        # The cost carries rounding noise of ~1e-13 relative (Np * n_sub RK4 steps).
-        # Below a predicted decrease of 1e-12 relative the Armijo test cannot decide
-        # (it would accept or reject at random): there the Gauss-Newton step is
-        # taken in full, without line search (the local model is accurate that
-        # close), and the iteration stops.
-        resolvable = -slope > 1e-12 * (1.0 + jnp.abs(c))
-
-        def trial(alpha):
-            u_t = jnp.clip(s.u + alpha * d, lo, hi)
-            return (alpha, u_t) + evaluate(u_t)
-
-        def ls_cond(a):
-            alpha, _, c_new, _ = a
-            return resolvable & (c_new > c + 1e-4 * alpha * slope + 1e-15 * jnp.abs(c)) & (alpha > 1e-6)
-
-        def ls_body(a):
-            return trial(0.5 * a[0])
-
-        alpha, u_t, c_new, aux_t = lax.while_loop(ls_cond, ls_body, trial(jnp.asarray(1.0)))
-        accept = (c_new <= c + 1e-15 * jnp.abs(c) + 1e-300) | ~resolvable
-        u_new = jnp.where(accept, u_t, s.u)
-        aux_new = jax.tree_util.tree_map(lambda a_, b_: jnp.where(accept, a_, b_), aux_t, s.aux)
-        small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(s.u)))
-        done = small | ~resolvable | (kkt <= tol * (1.0 + jnp.abs(g).max())) | ~accept
-        return S(u_new, jnp.where(accept, c_new, c), aux_new, s.it + 1, s.qp_it + qp.iterations, done, kkt,
-                 (~accept) & ~small)
-
-    c0, aux0 = evaluate(u0)
-    s0 = S(u0, c0, aux0, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False),
-           jnp.asarray(jnp.inf), jnp.asarray(False))
-    s = lax.while_loop(lambda s: (~s.done) & (s.it < maxiter), body, s0)
-    return s
+    return step
 
 
 @dataclasses.dataclass(frozen=True)
-class NMPC(ControllerMixin):
+class NMPC(Controller):
     """Nominal NMPC at theta_nom (paper (79)).
 
     Args:
@@ -136,12 +108,27 @@ class NMPC(ControllerMixin):
     maxiter: int = 30
     tol: float = 1e-10
 
-    def solve_core(self, x, u_ref, y_ref, w=None, warm=None, theta=None):
-        theta = self.prob.theta_nom if theta is None else theta
+    differentiable: ClassVar[bool] = True
+
+    def __post_init__(self):
+        check_options(self)
+
+    def init_warm(self, u_ref):
+        zero = jnp.asarray(0, jnp.int32)
+        return NMPCSolution(**self._common(warm_from_reference(u_ref), jnp.inf, False, RES.SUCCESSFUL, False, 0),
+                            qp_iterations=zero, projected_gradient=jnp.asarray(jnp.inf))
+
+    def solve_core(self, x, u_ref, y_ref, w=None, warm=None):
+        return self.solve_at(x, u_ref, y_ref, w, warm, self.prob.theta_nom)
+
+    def solve_at(self, x, u_ref, y_ref, w, warm, theta):
+        """``solve_core`` with the model's parameters ``theta`` instead of theta_nom
+        (an NMPC that knows the plant: the reference the robust controllers are
+        compared with)."""
         params = (self.prob, x, u_ref, y_ref, w, theta)
         # The Gauss-Newton loop runs on stop-gradient copies; gradients of u with
         # respect to (V, W, x, references, theta) come from the implicit function
-        # theorem at the solution (lrmpc_jax.implicit), so the closed loop is
+        # theorem at the solution (lrmpc_jax.solvers.implicit), so the closed loop is
         # differentiable end to end.
         sol = self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
         lo = jnp.full(self.prob.Np, self.prob.u_min)
@@ -170,13 +157,12 @@ class NMPC(ControllerMixin):
             return g, H
 
         u0 = warm_u(warm, u_ref, prob.u_min, prob.u_max)
-        s = gauss_newton_sqp(prob, evaluate, model, x, u0, maxiter=self.maxiter, tol=self.tol)
-        ok = jnp.all(jnp.isfinite(s.u)) & jnp.isfinite(s.cost)
+        s = sqp(evaluate, gauss_newton_step(model, prob.u_min, prob.u_max, self.tol), u0, None,
+                prob.u_min, prob.u_max, maxiter=self.maxiter, ls_maxiter=20, accept_unresolved=True)
+        ok = jnp.all(jnp.isfinite(s.u)) & jnp.isfinite(s.merit)
         u = fallback(ok, s.u, u_ref, prob.u_min, prob.u_max)
-        status = jnp.where(~ok, RES.NONFINITE,
-                           jnp.where(s.ls_failed, RES.LINESEARCH_FAILED,
-                                     jnp.where(s.done, RES.SUCCESSFUL, RES.MAX_STEPS_REACHED))).astype(jnp.int32)
-        return NMPCSolution(u, ok & s.done & ~s.ls_failed, s.cost, s.it, s.qp_it, s.kkt, status, ~ok)
+        return NMPCSolution(**self._common(u, s.merit, s.success, s.status, ~ok, s.iterations),
+                            qp_iterations=s.qp_iterations, projected_gradient=s.kkt)
 
 
 def _implicit_cost(u, params):

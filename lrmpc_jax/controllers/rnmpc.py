@@ -3,7 +3,7 @@
     min_{u_min <= u <= u_max}  F(u) = max_{i = 1..n_s} Pi(x_k, u, theta_i),
     Pi(x, u, theta) = ||u - u_ref||_V^2 + ||Y(x, u, theta) - y_ref||_W^2
 
-Scenario sets (SPEC section 3): ``"extremes"`` = [theta_real, theta_mirror], the
+Scenario sets: ``"extremes"`` = [theta_real, theta_mirror], the
 two growth-extreme corners the paper uses (its monotonicity argument);
 ``"vertices"`` = all 2^ntheta corners of the box [theta_nom -+ dtheta_max]; or
 any user array [n_s, ntheta].
@@ -22,7 +22,7 @@ and H = sum_i lambda_i 2 (V + J_i'W J_i), the Gauss-Newton Hessian of the
 Lagrangian, lambda the scenario multipliers of the previous QP. Predictions and
 Jacobians of all working scenarios come from ONE vmapped call
 (:func:`lrmpc_jax.sensitivity.sample_jacobians` per scenario). The QP is solved
-exactly by a small primal active-set method (:func:`minimax_qp`): its feasible
+exactly by a small primal active-set method (:func:`lrmpc_jax.solvers.minimax_qp.minimax_qp`): its feasible
 start (d = 0, t = max f) is known, the working set never loses its last scenario
 row (that multiplier is 1), and each iteration is one dense (n + 1 + K) KKT
 solve. We do not use ADMM (OSQP / ``jaxopt.BoxOSQP``) here: on these tiny QPs
@@ -61,9 +61,11 @@ from jax import lax
 from .. import _checks
 from .. import _results as RES
 from ..integrate import predict
-from ..problem import Problem, theta_mirror, theta_real
+from ..problem import Problem, growth_extremes
 from ..sensitivity import chain_sensitivities, sample_jacobians
-from .base import ControllerMixin, fallback, warm_u
+from ..solvers.minimax_qp import MinimaxQPSolution, minimax_qp
+from ..solvers.sqp import Step, sqp
+from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
 #: relative tie tolerance defining ``active_set`` (scenarios at the worst-case cost).
 ACTIVE_RTOL = 1e-7
@@ -74,32 +76,33 @@ class RNMPCSolution(NamedTuple):
 
     Attributes:
         u: [Np] optimal input sequence, inside [u_min, u_max].
-        converged: bool, the SQP stopped on its tolerance (QPs and line search fine).
         value: worst-case cost F(u) = max_i Pi(x, u, theta_i).
+        converged: the SQP stopped on its tolerance (QPs and line search fine).
+        status: int32 code of :mod:`lrmpc_jax._results`.
+        fallback: the safe input clip(u_ref) was applied (non-finite solve).
+        iterations: minimax SQP iterations.
         costs: [n_s] cost Pi(x, u, theta_i) of every scenario at ``u``.
         active: int32 index of the worst scenario (argmax of ``costs``).
         active_set: [n_s] bool, scenarios whose cost is within ``ACTIVE_RTOL``
             (relative) of the worst case.
         multipliers: [n_s] scenario multipliers (>= 0, sum 1) of the last QP.
-        iterations: SQP iterations.
-        qp_iterations: total active-set iterations of the QPs.
-        kkt_error: last predicted decrease of the max-function (0 at a KKT point).
-        status: int32 code of :mod:`lrmpc_jax._results`.
-        fallback: the safe input clip(u_ref) was applied (non-finite solve).
+        qp_iterations: active-set iterations of the minimax QPs, summed.
+        predicted_decrease: the last predicted decrease of the max-function
+            (0 at a KKT point).
     """
 
     u: jax.Array
-    converged: jax.Array
     value: jax.Array
+    converged: jax.Array
+    status: jax.Array
+    fallback: jax.Array
+    iterations: jax.Array
     costs: jax.Array
     active: jax.Array
     active_set: jax.Array
     multipliers: jax.Array
-    iterations: jax.Array
     qp_iterations: jax.Array
-    kkt_error: jax.Array
-    status: jax.Array
-    fallback: jax.Array
+    predicted_decrease: jax.Array
 
 
 # ----------------------------------------------------------------------------- scenario sets
@@ -118,7 +121,7 @@ def scenario_set(prob: Problem, scenarios="extremes"):
     nth = prob.model.ntheta
     if isinstance(scenarios, str):
         if scenarios == "extremes":
-            return jnp.stack([theta_real(prob), theta_mirror(prob)])
+            return jnp.stack(growth_extremes(prob))
         if scenarios == "vertices":
             if nth > 12:
                 raise ValueError(f"`scenarios='vertices'` would give 2^{nth} scenarios; pass an array instead")
@@ -133,138 +136,6 @@ def scenario_set(prob: Problem, scenarios="extremes"):
     return scenarios
 
 
-# ----------------------------------------------------------------------------- the epigraph QP
-
-
-class MinimaxQPSolution(NamedTuple):
-    """Result of :func:`minimax_qp`.
-
-    Attributes:
-        d: [n] step; t: model value max_i (f_i + g_i'd) at the solution;
-        lam: [K] scenario multipliers (>= 0, sum 1); free: [n] bool (strictly
-        inside the box); at_hi: [n] bool (fixed at the upper bound);
-        iterations; converged (KKT met within ``maxiter``).
-    """
-
-    d: jax.Array
-    t: jax.Array
-    lam: jax.Array
-    free: jax.Array
-    at_hi: jax.Array
-    iterations: jax.Array
-    converged: jax.Array
-
-
-class _QPState(NamedTuple):
-    d: jax.Array
-    t: jax.Array
-    free: jax.Array
-    S: jax.Array
-    lam: jax.Array
-    it: jax.Array
-    done: jax.Array
-
-
-def minimax_qp(H, f, G, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12) -> MinimaxQPSolution:
-    """Exact solution of the minimax SQP subproblem by a primal active-set method.
-
-        min_{d, t}  t + 1/2 d'H d   s.t.  f_i + G_i d <= t  (i = 1..K),  lo <= d <= hi
-
-    Args:
-        H: [n, n] symmetric positive definite.
-        f: [K] values; G: [K, n] gradients.
-        lo, hi: [n] bounds with lo <= 0 <= hi (d = 0 is feasible).
-        maxiter: active-set iterations (default ``3 (n + K) + 10``).
-        tol: tolerance on the multipliers (scenario multipliers are O(1); bound
-            multipliers are scaled by the data).
-
-    Working set: the fixed variables (bounds, handled by pinning them like
-    :mod:`lrmpc_jax.qp`) and the active scenario rows S. The EQP on the working
-    set is the square system (unknowns d, t, lam; n + 1 + K rows)::
-
-        free j:    (H d)_j + sum_{i in S} G_ij lam_i = 0      fixed j:  d_j = d_j(current)
-                   sum_{i in S} lam_i = 1
-        i in S:    G_i d - t = -f_i                           i not in S:  lam_i = 0
-
-    nonsingular while S is non-empty and its rows are independent (both kept by
-    the method: the start has S = {argmax f}, a scenario with lam = 1 is never
-    dropped, and a blocking row always has G_i p - p_t > 0 with p in the null
-    space of the working rows).
-    """
-    n = H.shape[0]
-    K = f.shape[0]
-    dtype = H.dtype
-    maxiter = 3 * (n + K) + 10 if maxiter is None else maxiter
-    scale = 1.0 + jnp.max(jnp.abs(G)) + jnp.max(jnp.abs(H)) * (1.0 + jnp.max(hi - lo))
-    btol = tol * scale
-    eye_n = jnp.eye(n, dtype=dtype)
-    eye_K = jnp.eye(K, dtype=dtype)
-
-    def eqp(st):
-        fr = st.free.astype(dtype)
-        s = st.S.astype(dtype)
-        top = jnp.concatenate([H * fr[:, None] + eye_n * (1.0 - fr)[:, None], jnp.zeros((n, 1), dtype),
-                               G.T * fr[:, None] * s[None, :]], axis=1)
-        mid = jnp.concatenate([jnp.zeros((1, n + 1), dtype), s[None, :]], axis=1)
-        bot = jnp.concatenate([G * s[:, None], -s[:, None], eye_K * (1.0 - s)[:, None]], axis=1)
-        M = jnp.concatenate([top, mid, bot], axis=0)
-        rhs = jnp.concatenate([(1.0 - fr) * st.d, jnp.ones((1,), dtype), -f * s])
-        y = jnp.linalg.solve(M, rhs)
-        # fixed entries exactly at their bound (the solve returns them only to rounding)
-        return jnp.where(st.free, y[:n], st.d), y[n], y[n + 1:] * s
-
-    def body(st):
-        d_hat, t_hat, lam = eqp(st)
-        pd, pt = d_hat - st.d, t_hat - st.t
-        # blocking bounds (free variables)
-        to_lo = jnp.where(st.free & (pd < 0), (lo - st.d) / jnp.where(pd < 0, pd, -1.0), jnp.inf)
-        to_hi = jnp.where(st.free & (pd > 0), (hi - st.d) / jnp.where(pd > 0, pd, 1.0), jnp.inf)
-        rb = jnp.maximum(jnp.minimum(to_lo, to_hi), 0.0)
-        jb = jnp.argmin(rb)
-        # blocking scenario rows (not in S): c_i + alpha a_i'p <= 0
-        ap = G @ pd - pt
-        c = f + G @ st.d - st.t
-        pnorm = jnp.max(jnp.abs(pd)) + jnp.abs(pt)
-        gnorm = jnp.max(jnp.abs(G), axis=1) + 1.0
-        moving = (~st.S) & (ap > 1e-13 * gnorm * pnorm)
-        rs = jnp.where(moving, jnp.maximum(-c, 0.0) / jnp.where(moving, ap, 1.0), jnp.inf)
-        js = jnp.argmin(rs)
-        alpha = jnp.minimum(rb[jb], rs[js])
-        blocked = alpha < 1.0
-        by_bound = rb[jb] <= rs[js]
-        a = jnp.clip(alpha, 0.0, 1.0)
-        d_b = st.d + a * pd
-        t_b = st.t + a * pt
-        bound_val = jnp.where(to_lo[jb] <= to_hi[jb], lo[jb], hi[jb])
-        d_b = jnp.where(by_bound, d_b.at[jb].set(bound_val), d_b)
-        free_b = jnp.where(by_bound, st.free.at[jb].set(False), st.free)
-        S_b = jnp.where(by_bound, st.S, st.S.at[js].set(True))
-        # full step: multipliers of the working set
-        g = H @ d_hat + G.T @ lam
-        at_lo = (~st.free) & (st.d <= lo)
-        mb = jnp.where(st.free, jnp.inf, jnp.where(at_lo, g, -g)) / scale
-        mb = jnp.where((~st.free) & (lo >= hi), jnp.inf, mb)
-        ms = jnp.where(st.S, lam, jnp.inf)
-        kb, ks = jnp.argmin(mb), jnp.argmin(ms)
-        optimal = (mb[kb] >= -btol / scale) & (ms[ks] >= -tol)
-        drop_bound = mb[kb] <= ms[ks]
-        free_f = jnp.where(optimal | ~drop_bound, st.free, st.free.at[kb].set(True))
-        S_f = jnp.where(optimal | drop_bound, st.S, st.S.at[ks].set(False))
-        d_new = jnp.clip(jnp.where(blocked, d_b, d_hat), lo, hi)
-        return _QPState(d_new, jnp.where(blocked, t_b, t_hat), jnp.where(blocked, free_b, free_f),
-                        jnp.where(blocked, S_b, S_f), lam, st.it + 1, (~blocked) & optimal)
-
-    d0 = jnp.zeros(n, dtype)
-    free0 = (lo < 0) & (hi > 0)
-    S0 = jnp.arange(K) == jnp.argmax(f)
-    st0 = _QPState(d0, jnp.max(f), free0, S0, S0.astype(dtype), jnp.asarray(0, jnp.int32), jnp.asarray(False))
-    st = lax.while_loop(lambda s: (~s.done) & (s.it < maxiter), body, st0)
-    at_hi = (~st.free) & (st.d >= hi)
-    # t is the model value at d (equal to the EQP's t on convergence)
-    t = jnp.max(f + G @ st.d)
-    return MinimaxQPSolution(st.d, t, st.lam, st.free, at_hi, st.it, st.done)
-
-
 # ----------------------------------------------------------------------------- controller
 
 
@@ -276,7 +147,7 @@ def _scenario_costs(prob, x, u, u_ref, y_ref, w, thetas):
 
 
 @dataclasses.dataclass(frozen=True)
-class RNMPC(ControllerMixin):
+class RNMPC(Controller):
     """Min-max robust NMPC over a parameter scenario set (paper (8)-(10), (80)).
 
     Args:
@@ -317,15 +188,7 @@ class RNMPC(ControllerMixin):
             if not isinstance(self.prob, Problem):
                 raise ValueError(f"`prob` must be a lrmpc_jax Problem, got {type(self.prob).__name__}")
             object.__setattr__(self, "scenarios", scenario_set(self.prob, sc))
-        for name in ("maxiter", "ls_maxiter"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
-        if not isinstance(self.tol, (int, float)) or not self.tol > 0:
-            raise ValueError(f"`tol` must be a positive number, got {self.tol!r}")
-        k = self.n_linearized
-        if k is not None and (not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 1):
-            raise ValueError(f"`n_linearized` must be None or an integer >= 1, got {k!r}")
+        check_options(self, ints=("maxiter", "ls_maxiter", "n_linearized"))
 
     @property
     def n_scenarios(self) -> int:
@@ -336,6 +199,17 @@ class RNMPC(ControllerMixin):
         k = self.n_linearized
         return min(n_s, self.prob.Np + 3) if k is None else min(n_s, int(k))
 
+    def init_warm(self, u_ref):
+        """The loop's first warm start: ``u`` from the reference and all-zero
+        ``multipliers``, which carry no information (the first Hessian then uses the
+        worst scenario at the start point, as a cold start does)."""
+        n_s = self.n_scenarios
+        zero = jnp.asarray(0, jnp.int32)
+        return RNMPCSolution(**self._common(warm_from_reference(u_ref), jnp.inf, False, RES.SUCCESSFUL, False, 0),
+                             costs=jnp.zeros(n_s), active=zero, active_set=jnp.zeros(n_s, bool),
+                             multipliers=jnp.zeros(n_s), qp_iterations=zero,
+                             predicted_decrease=jnp.asarray(jnp.inf))
+
     def solve_core(self, x, u_ref, y_ref, w=None, warm=None):
         prob = self.prob
         V, W = prob.V, prob.W
@@ -345,9 +219,11 @@ class RNMPC(ControllerMixin):
         n_s = thetas.shape[0]
         K = self._n_lin()
         dtype = thetas.dtype
+        tol = self.tol
 
-        def costs_at(u):
-            return _scenario_costs(prob, x, u, u_ref, y_ref, w, thetas)
+        def evaluate(u):
+            c = _scenario_costs(prob, x, u, u_ref, y_ref, w, thetas)
+            return jnp.max(c), c
 
         def models(u, idx):
             def one(th):
@@ -368,98 +244,51 @@ class RNMPC(ControllerMixin):
             noise = 1e-13 * (1.0 + fmax + jnp.sqrt(fmax * jnp.trace(W)) * jnp.max(jnp.abs(Y)))
             return f, g, Hs, noise
 
-        class S(NamedTuple):
-            u: jax.Array
-            F: jax.Array
-            costs: jax.Array
-            lam: jax.Array
-            it: jax.Array
-            qp_it: jax.Array
-            dec: jax.Array
-            done: jax.Array
-            success: jax.Array
-            qp_ok: jax.Array
-
-        def body(s):
-            if K == n_s:
-                idx = jnp.arange(n_s)
-            else:
-                idx = lax.top_k(s.costs, K)[1]
-            f, g, Hs, noise = models(s.u, idx)
-            lamK = s.lam[idx]
+        def step(u, F, costs, lam):
+            idx = jnp.arange(n_s) if K == n_s else lax.top_k(costs, K)[1]
+            f, g, Hs, noise = models(u, idx)
+            lamK = lam[idx]
             tot = jnp.sum(lamK)
             lamK = jnp.where(tot > 0.5, lamK / jnp.where(tot > 0, tot, 1.0),
                              (jnp.arange(K) == jnp.argmax(f)).astype(dtype))
             H = jnp.einsum("k,kij->ij", lamK, Hs)
             H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / Np * jnp.eye(Np, dtype=dtype)
-            Fm = jnp.max(f)
-            qp = minimax_qp(H, f - Fm, g, lo - s.u, hi - s.u)
+            qp = minimax_qp(H, f - jnp.max(f), g, lo - u, hi - u)
             d = qp.d
             dec = jnp.maximum(-qp.t, 0.0)  # predicted decrease of the max-function model
             # snap bound-fixed entries exactly onto the bounds on a full step
-            u_full = jnp.where(qp.free, s.u + d, jnp.where(qp.at_hi, hi, lo))
-
-            def trial(alpha):
-                return jnp.where(alpha >= 1.0, u_full, jnp.clip(s.u + alpha * d, lo, hi))
-
-            # Below the rounding level of the costs the Armijo test cannot decide
-            # (it would backtrack on noise; under vmap one such lane would make the
-            # whole batch run every halving): the full step is tried once, and the
-            # iteration stops on ``tiny`` below.
-            resolvable = dec > noise
-
-            def ls_cond(a):
-                alpha, _, c = a
-                armijo = jnp.max(c) <= s.F - 1e-4 * alpha * dec + 1e-15 * jnp.abs(s.F)
-                return resolvable & (~armijo) & (alpha > 2.0 ** -self.ls_maxiter)
-
-            def ls_body(a):
-                alpha = 0.5 * a[0]
-                u_t = trial(alpha)
-                return alpha, u_t, costs_at(u_t)
-
-            c1 = costs_at(u_full)
-            alpha, u_t, c_t = lax.while_loop(ls_cond, ls_body, (jnp.asarray(1.0, dtype), u_full, c1))
-            F_t = jnp.max(c_t)
-            accept = (F_t <= s.F + 1e-15 * jnp.abs(s.F)) & jnp.all(jnp.isfinite(c_t))
+            u_full = jnp.where(qp.free, u + d, jnp.where(qp.at_hi, hi, lo))
             qp_ok = qp.converged & jnp.all(jnp.isfinite(d)) & jnp.isfinite(qp.t)
             # an unconverged QP still returns a feasible descent step (the active-set
             # iterates are feasible and decrease the QP objective): take it, but
             # only a converged QP can certify optimality
-            small = qp_ok & (jnp.max(jnp.abs(d)) <= self.tol * (1.0 + jnp.max(jnp.abs(s.u))))
+            small = qp_ok & (jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(u))))
             tiny = qp_ok & (dec <= noise)
             lam_full = jnp.zeros(n_s, dtype).at[idx].set(qp.lam)
-            success = small | tiny
-            return S(jnp.where(accept, u_t, s.u), jnp.where(accept, F_t, s.F), jnp.where(accept, c_t, s.costs),
-                     jnp.where(qp_ok, lam_full, s.lam), s.it + 1, s.qp_it + qp.iterations,
-                     jnp.where(jnp.isfinite(dec), dec, jnp.inf), success | ~accept, success, qp_ok)
+            return Step(d, u_full, dec, dec > noise, small | tiny, qp_ok, qp.iterations,
+                        jnp.where(jnp.isfinite(dec), dec, jnp.inf), jnp.where(qp_ok, lam_full, lam))
 
         u0 = warm_u(warm, u_ref, lo, hi)
-        c0 = costs_at(u0)
+        c0 = evaluate(u0)[1]
         lam_w = getattr(warm, "multipliers", None)
         lam_max = (jnp.arange(n_s) == jnp.argmax(c0)).astype(dtype)
         if lam_w is not None and jnp.shape(lam_w) == (n_s,):
             lam0 = jnp.where(jnp.isfinite(lam_w) & (lam_w >= 0), lam_w, 0.0)
-            # an all-zero warm start (e.g. the simulator's first sample) carries no information
+            # all-zero multipliers (init_warm) carry no information
             lam0 = jnp.where(jnp.sum(lam0) > 0, lam0, lam_max)
         else:
             lam0 = lam_max
-        zero = jnp.asarray(0, jnp.int32)
-        s0 = S(u0, jnp.max(c0), c0, lam0, zero, zero, jnp.asarray(jnp.inf, dtype), jnp.asarray(False),
-               jnp.asarray(False), jnp.asarray(True))
-        s0 = s0._replace(done=~jnp.all(jnp.isfinite(c0)))
-        s = lax.while_loop(lambda s: (~s.done) & (s.it < self.maxiter), body, s0)
+        s = sqp(evaluate, step, u0, lam0, lo, hi, maxiter=self.maxiter, ls_maxiter=self.ls_maxiter)
 
-        ok = jnp.all(jnp.isfinite(s.u)) & jnp.all(jnp.isfinite(s.costs))
+        ok = jnp.all(jnp.isfinite(s.u)) & jnp.all(jnp.isfinite(s.aux))
         u = fallback(ok, s.u, u_ref, lo, hi)
-        status = jnp.where(~ok, RES.NONFINITE,
-                           jnp.where(s.success, RES.SUCCESSFUL,
-                                     jnp.where(~s.done, RES.MAX_STEPS_REACHED,
-                                               jnp.where(~s.qp_ok, RES.QP_NOT_CONVERGED, RES.LINESEARCH_FAILED))))
-        F = s.F
-        active_set = s.costs >= F - ACTIVE_RTOL * (1.0 + jnp.abs(F))
-        return RNMPCSolution(u, ok & s.success, F, s.costs, jnp.argmax(s.costs).astype(jnp.int32), active_set,
-                             s.lam, s.it, s.qp_it, s.dec, status.astype(jnp.int32), ~ok)
+        status = jnp.where(ok, s.status, RES.NONFINITE)
+        F = s.merit
+        costs = s.aux
+        active_set = costs >= F - ACTIVE_RTOL * (1.0 + jnp.abs(F))
+        return RNMPCSolution(**self._common(u, F, ok & s.success, status, ~ok, s.iterations), costs=costs,
+                             active=jnp.argmax(costs).astype(jnp.int32), active_set=active_set,
+                             multipliers=s.carry, qp_iterations=s.qp_iterations, predicted_decrease=s.kkt)
 
 
 jax.tree_util.register_dataclass(RNMPC, data_fields=["prob", "scenarios"],

@@ -26,8 +26,11 @@ def _cmd_demo(args):
     fig, ax = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
     ax[0].plot(traj.t[1:], traj.x[1:, 0], label="X (NMPC, theta_real)")
     ax[0].plot(traj.t[1:], traj.y_ref, "k--", label="X_ref")
-    ax[0].legend(); ax[0].set_ylabel("X")
-    ax[1].step(traj.t[:-1], traj.u, where="post"); ax[1].set_ylabel("D [1/d]"); ax[1].set_xlabel("t [d]")
+    ax[0].legend()
+    ax[0].set_ylabel("X")
+    ax[1].step(traj.t[:-1], traj.u, where="post")
+    ax[1].set_ylabel("D [1/d]")
+    ax[1].set_xlabel("t [d]")
     path = os.path.join(args.out, "demo_nmpc.png")
     fig.savefig(path, dpi=120)
     print(f"mean |X - X_ref| = {float(np.mean(np.abs(traj.error))):.4f}; wrote {path}")
@@ -78,6 +81,8 @@ def _cmd_montecarlo(args):
 
     import lrmpc_jax as lj
 
+    from .report import markdown_table
+
     prob = lj.paper_problem()
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     ctrls = {n: make_controller(n, prob) for n in names}
@@ -102,14 +107,11 @@ def _cmd_montecarlo(args):
             for i in range(r.theta.shape[0]):
                 w.writerow([n, i, *np.asarray(r.theta[i]).tolist(), float(r.mean_error[i]), float(r.rms_error[i]),
                             float(r.max_abs_error[i]), int(r.failures[i]), int(r.fallbacks[i])])
-    lines = ["| controller | runs | mean of mean(e) | std of mean(e) | mean RMS | max abs | failed solves | time [s] |",
-             "|---|---|---|---|---|---|---|---|"]
-    for n in names:
-        s = summary[n]
-        lines.append(f"| {n} | {s['n_runs']} | {s['mean_of_mean_error']:.4g} | {s['std_of_mean_error']:.4g} | "
-                     f"{s['mean_rms_error']:.4g} | {s['max_abs_error']:.4g} | {s['failed_solves']} / {s['total_solves']} | "
-                     f"{s['wall_time_s_incl_compile']:.2f} |")
-    table = "\n".join(lines)
+    table = markdown_table(
+        ["controller", "runs", "mean of mean(e)", "std of mean(e)", "mean RMS", "max abs", "failed solves", "time [s]"],
+        [[n, s["n_runs"], s["mean_of_mean_error"], s["std_of_mean_error"], s["mean_rms_error"], s["max_abs_error"],
+          f"{s['failed_solves']} / {s['total_solves']}", f"{s['wall_time_s_incl_compile']:.2f}"]
+         for n, s in ((n, summary[n]) for n in names)])
     with open(os.path.join(args.out, "montecarlo.md"), "w") as f:
         f.write(table + "\n")
     with open(os.path.join(args.out, "montecarlo.json"), "w") as f:
@@ -123,7 +125,8 @@ def _cmd_montecarlo(args):
         axs[1].hist(np.asarray(r.mean_error), bins=30, alpha=0.5, label=n)
     axs[0].set(xlabel="t [d]", ylabel="X - X_ref", title="tracking error (median, 5-95 %)")
     axs[1].set(xlabel="per-run mean(X - X_ref)", ylabel="runs")
-    axs[0].legend(); axs[1].legend()
+    axs[0].legend()
+    axs[1].legend()
     fig.tight_layout()
     fig.savefig(os.path.join(args.out, "montecarlo.png"), dpi=120)
     print(table)
@@ -140,11 +143,12 @@ def _cmd_bench(args):
     try:
         parse_only(args.only)
     except ValueError as e:
-        raise SystemExit(f"lrmpc bench: {e}")
+        raise SystemExit(f"lrmpc bench: {e}") from None
     os.makedirs(args.out, exist_ok=True)
     jsonl = os.path.join(args.out, "bench.jsonl")
     md = os.path.join(args.out, "bench.md")
-    recs = run_suite(quick=args.quick, only=args.only, jsonl=jsonl, progress=not args.no_progress, seed=args.seed)
+    recs = run_suite(quick=args.quick, only=args.only, jsonl=jsonl, progress=not args.no_progress, seed=args.seed,
+                     smoke=args.smoke)
     text = markdown(recs)
     with open(md, "w") as f:
         f.write(text + "\n")
@@ -189,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmark suite: JAX against the scipy baseline (bench.md + bench.jsonl)")
     b.add_argument("--out", default="results", help="output folder for bench.md and bench.jsonl (default ./results)")
     b.add_argument("--quick", action="store_true", help="fewer repeats, states, runs and sizes (a few minutes)")
+    b.add_argument("--smoke", action="store_true", help="tiny sizes, NMPC and LRMPC: checks that the suite runs")
     b.add_argument("--only", action="append", default=None,
                    help="comma-separated benchmarks (per_sample, closed_loop, monte_carlo, scaling_np, "
                         "scaling_ntheta, scaling_mc) and/or controllers (NMPC, RNMPC, LRMPC)")

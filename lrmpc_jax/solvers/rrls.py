@@ -27,11 +27,11 @@ costs one small box QP. Three searches find lambda*:
 
 All three agree to the tests' tolerances (tests/test_rrls.py, test_lrmpc.py).
 
-The hard case (SPEC note iv). On the paper's problem lambda* is usually
+The hard case. On the paper's problem lambda* is usually
 lambda_min itself: the term (q_1^T (A z - b))^2 / (lambda - sigma_1) forces
 q_1^T (A z - b) = 0 as lambda -> lambda_min^+. Forming E(lambda) = V + A^T W(lambda) A
 there is hopeless (condition ~ 1/(lambda - lambda_min)); instead each term is a
-penalty row of :func:`lrmpc_jax.qp.solve_box_qp_core`, whose augmented KKT system
+penalty row of :func:`lrmpc_jax.solvers.qp.solve_box_qp_core`, whose augmented KKT system
 stays well conditioned and tends to the equality-constrained QP in the limit.
 The bracket's lower end is lambda_min (1 + 1e-13): J there equals the limit
 J(lambda_min^+) to ~1e-13 relative, and ``hard_case`` reports that the minimum
@@ -54,8 +54,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _checks
-from . import _results as RES
+from .. import _checks
+from .. import _results as RES
 from jax import lax
 
 from .linesearch import GoldenResult, golden_section, grid_search
@@ -236,7 +236,7 @@ SEARCHES = ("secant", "golden", "grid")
 
 
 def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int] = 40, search: str = "secant",
-              qp_maxiter=None) -> RRLSSolution:
+              qp_maxiter=None, tol: float = 1e-12) -> RRLSSolution:
     """Jit/vmap-friendly robust regularised least squares (no input checks).
 
     Args:
@@ -248,6 +248,7 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
             dJ/dlambda = 0, a few QPs), "golden" (the paper's golden-section search
             on log(lambda - lambda_min)) or "grid" (parallel: 8 candidates per
             iteration, vmapped).
+        tol: relative tolerance of the secant search (on psi and on the bracket).
 
     Returns:
         :class:`RRLSSolution`.
@@ -283,7 +284,8 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
         m_lo = _mu_norm(prep, qp_lo)
         psi_lo = 1.0 / jnp.maximum(m_lo, tiny) - 0.5 / jnp.sqrt(jnp.maximum(prep.gamma2, tiny))
         sr = _secant_search(prep, lo, hi, lax.stop_gradient(g_lo), lax.stop_gradient(g_hi),
-                            lax.stop_gradient(psi_lo), z_lo, skip, maxiter=iterations, qp_maxiter=qp_maxiter)
+                            lax.stop_gradient(psi_lo), z_lo, skip, maxiter=iterations, qp_maxiter=qp_maxiter,
+                            rtol=tol)
         res = GoldenResult(jnp.where(skip, t_lo, sr.x), jnp.asarray(jnp.nan), jnp.where(skip, t_lo, sr.lower),
                            jnp.where(skip, t_lo, sr.upper), skip, sr.at_upper & ~skip, sr.evaluations)
     else:
@@ -341,9 +343,8 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     lam = jnp.where(hard, prep.sigma1, lam)
     at_upper = res.at_upper & ~degenerate
     finite = jnp.all(jnp.isfinite(qp.z)) & jnp.isfinite(J)
-    status = jnp.where(~finite, RES.NONFINITE,
-                       jnp.where(~qp.converged, RES.QP_NOT_CONVERGED,
-                                 jnp.where(at_upper, RES.LINESEARCH_FAILED, RES.SUCCESSFUL))).astype(jnp.int32)
+    status = RES.select((~finite, RES.NONFINITE), (~qp.converged, RES.QP_NOT_CONVERGED),
+                        (at_upper, RES.LINESEARCH_FAILED))
     converged = finite & qp.converged & ~at_upper
     n_eval = res.evaluations + 1 + jnp.where(hard, 0, 2)  # lower end; Newton + final QP
     return RRLSSolution(qp.z, lam, J, prep.sigma1, hard, at_upper, converged, n_eval.astype(jnp.int32),
@@ -379,7 +380,7 @@ _rrls_jit = jax.jit(rrls_core, static_argnames=("iterations", "search", "qp_maxi
 
 
 def rrls(A, b, C, V, W, gamma, lo, hi, *, iterations: int = 40, search: str = "secant", full_output: bool = False):
-    """Exact box-constrained robust regularised least squares (SPEC section 3).
+    """Exact box-constrained robust regularised least squares (paper (52)-(66)).
 
     ``min_{lo <= z <= hi} max_{||xi|| <= gamma} ||z||_V^2 + ||A z - b + C xi||_W^2``
 

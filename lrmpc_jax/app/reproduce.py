@@ -6,23 +6,18 @@ run made here; the paper's values are printed beside them for comparison only.
 
 from __future__ import annotations
 
-import csv
 import json
 import os
-import platform
 import time
-from typing import Dict
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-#: The paper's reported values (Tables III-IV, section 6.3).
-PAPER_TABLE3 = {  # seconds per sample, MATLAB on a PC: (min, mean, max)
-    "NMPC": (1e-5, 0.014, 0.29),
-    "RNMPC": (0.55, 1.85, 19.31),
-    "LRMPC": (1e-5, 0.01, 0.09),
-}
+from .report import PAPER_TABLE3, machine_info, write_table
+
+#: The paper's reported values (Table III, seconds per sample, is :data:`lrmpc_jax.app.report.PAPER_TABLE3`;
+#: Table IV and section 6.3 here).
 PAPER_TABLE4 = {"NMPC": (-0.07, 0.219), "LRMPC": (-0.05, 0.014)}  # mean, std of per-run mean(X - X_ref)
 PAPER_LIGHT = {"NMPC": 0.8, "LRMPC": 0.3, "RNMPC": "smallest"}  # steady tracking error
 
@@ -40,21 +35,6 @@ def _controllers(prob, quick: bool):
     return dict(sorted(ctrls.items(), key=lambda kv: ["NMPC", "RNMPC", "LRMPC"].index(kv[0])))
 
 
-def _write_table(out, name, header, rows):
-    with open(os.path.join(out, name + ".csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows)
-    def fmt(v):  # markdown cell: pipes inside a cell ("mean |e|") must be escaped
-        return (f"{v:.4g}" if isinstance(v, float) else str(v)).replace("|", "\\|")
-
-    lines = ["| " + " | ".join(fmt(h) for h in header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
-    with open(os.path.join(out, name + ".md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    return "\n".join(lines)
-
-
 def _time_solves(ctrl, xs, U, Yr):
     """Per-sample solve times (s) of ``ctrl.solve`` on recorded states, after compilation."""
     sol = ctrl.solve(xs[0], U[0], Yr[0])
@@ -70,7 +50,7 @@ def _time_solves(ctrl, xs, U, Yr):
     return np.asarray(times)
 
 
-def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: int = 0, progress: bool = True) -> Dict:
+def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: int = 0, progress: bool = True) -> dict:
     """Run scenarios 1-4 of SPEC section 5 and write figures/tables/summary to ``out``."""
     import matplotlib
 
@@ -94,7 +74,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                             "theta_nom": np.asarray(prob.theta_nom).tolist(),
                             "theta_real": np.asarray(theta_real).tolist(),
                             "case1_D_ref": [list(p) for p in lj.CASE1_D_REF],
-                            "controllers": list(ctrls), "machine": _machine()}}
+                            "controllers": list(ctrls), "machine": machine_info()}}
     summary["settings"]["integral_gain_beyond_paper"] = INTEGRAL_GAIN
     tasks = ["scenario 1: setpoint tracking", "scenario 2: computation time", "scenario 3: Monte-Carlo",
              "scenario 4: light disturbance", "beyond the paper: integral action", "figures"]
@@ -131,7 +111,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
         rows3.append([name, ts.min(), ts.mean(), ts.max(), p[0], p[1], p[2], p[1] / ts.mean()])
         bar.update()
     summary["table3_timing"] = s2
-    t3 = _write_table(out, "table3_timing", ["controller", "min [s]", "mean [s]", "max [s]", "paper min [s]",
+    t3 = write_table(out, "table3_timing", ["controller", "min [s]", "mean [s]", "max [s]", "paper min [s]",
                                              "paper mean [s]", "paper max [s]", "paper mean / ours"], rows3)
 
     # ---------------- scenario 3 (Table IV): Monte-Carlo, paired draws
@@ -153,7 +133,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
         rows4.append([name, s["mean_of_mean_error"], s["std_of_mean_error"], p[0], p[1], s["failed_solves"],
                       s["total_solves"]])
     summary["table4_montecarlo"] = s3
-    t4 = _write_table(out, "table4_montecarlo", ["controller", "mean of mean(X-X_ref)", "std of mean(X-X_ref)",
+    t4 = write_table(out, "table4_montecarlo", ["controller", "mean of mean(X-X_ref)", "std of mean(X-X_ref)",
                                                  "paper mean", "paper std", "failed solves", "solves"], rows4)
 
     # ---------------- scenario 4: day/night light on the plant, model at I_opt, X_ref = 25
@@ -179,7 +159,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     summary["scenario4_light"] = s4
     rows_l = [[n, s4[n]["theta_real"]["mean_abs_error_day"], s4[n]["theta_real"]["steady_error_second_half"],
                s4[n]["theta_nom"]["mean_abs_error_day"], str(PAPER_LIGHT.get(n, ""))] for n in ctrls]
-    tl = _write_table(out, "light_disturbance", ["controller", "mean |e| (theta_real)",
+    tl = write_table(out, "light_disturbance", ["controller", "mean |e| (theta_real)",
                                                  "mean |e| t>0.5 d (theta_real)", "mean |e| (theta_nom)",
                                                  "paper steady error"], rows_l)
 
@@ -202,14 +182,15 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                     "light_mean_abs_error_second_half": float(np.mean(np.abs(e4[half:]))),
                     "light_mean_error_second_half": float(np.mean(e4[half:])),
                     "light_mean_abs_error_second_half_without": s4[name]["theta_real"]["steady_error_second_half"],
-                    "failed_solves": int(np.sum(~np.asarray(tr1.info.converged)) + np.sum(~np.asarray(tr4.info.converged)))}
+                    "failed_solves": int(np.sum(~np.asarray(tr1.info.converged))
+                                         + np.sum(~np.asarray(tr4.info.converged)))}
         v = s5[name]
         rows_i.append([name, v["scenario1_mean_abs_error_without"], v["scenario1_mean_abs_error"],
                        v["light_mean_abs_error_second_half_without"], v["light_mean_abs_error_second_half"],
                        v["failed_solves"]])
         bar.update()
     summary["beyond_paper_integral_action"] = s5
-    ti = _write_table(out, "offset_free_integral_action",
+    ti = write_table(out, "offset_free_integral_action",
                       ["controller", "scenario 1 mean |e|", f"scenario 1, K_I = {INTEGRAL_GAIN:g}",
                        "light, mean |e| t>0.5 d", f"light, K_I = {INTEGRAL_GAIN:g}", "failed solves (with K_I)"],
                       rows_i)
@@ -243,7 +224,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     save(fig, "fig2_tracking_D.png")
     mc_names = [n for n in ("NMPC", "LRMPC") if n in mc]
     fig, axs = plt.subplots(1, len(mc_names), figsize=(10, 4), sharey=True)
-    for a, n in zip(np.atleast_1d(axs), mc_names):
+    for a, n in zip(np.atleast_1d(axs), mc_names, strict=False):
         a.plot(t[1:], np.asarray(mc[n][0].error).T, color=colors[n], alpha=0.15, lw=0.7)
         a.set(title=f"Fig. 3: {n}, {runs} runs", xlabel="t [d]")
     np.atleast_1d(axs)[0].set_ylabel("X - X_ref")
@@ -291,17 +272,13 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     report = (f"# lrmpc_jax reproduction ({'quick' if quick else 'full'})\n\n## Scenario 1 (setpoint tracking)\n\n"
-              + _write_table(out, "scenario1_tracking", ["controller", "mean |X-X_ref|", "mean X-X_ref", "failed solves"],
-                             [[n, v["mean_abs_error"], v["mean_error"], v["failed_solves"]]
-                              for n, v in summary["scenario1"].items()])
+              + write_table(out, "scenario1_tracking",
+                            ["controller", "mean |X-X_ref|", "mean X-X_ref", "failed solves"],
+                            [[n, v["mean_abs_error"], v["mean_error"], v["failed_solves"]]
+                             for n, v in summary["scenario1"].items()])
               + "\n\n## Table III (per-sample time)\n\n" + t3 + "\n\n## Table IV (Monte-Carlo)\n\n" + t4
               + "\n\n## Light disturbance\n\n" + tl
               + f"\n\n## Beyond the paper: offset-free integral action (K_I = {INTEGRAL_GAIN:g} 1/d)\n\n" + ti + "\n")
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write(report)
     return summary
-
-
-def _machine():
-    return {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-            "jax": jax.__version__, "backend": jax.default_backend(), "devices": len(jax.devices())}

@@ -11,7 +11,7 @@ written again here.
 
 What a careful user does, and this module does:
 
-* **Model and integrator.** The Droop RHS (SPEC section 1) in numpy, and a
+* **Model and integrator.** The Droop RHS (paper (68)-(73)) in numpy, and a
   classical RK4 with step ``Td`` and the input held over each sample, exactly
   the scheme of the paper (Table II). The integrator is vectorised over
   trajectories: several initial states / input sequences / parameter vectors
@@ -38,8 +38,8 @@ What a careful user does, and this module does:
   golden section with parabolic steps) of ``J(lambda)`` over
   ``log(lambda - lambda_min)``, and at each trial ``lambda`` the box QP solved
   exactly by ``scipy.optimize.lsq_linear(method="bvls")`` on its
-  least-squares form. The hard case (``lambda* = lambda_min``, SPEC section 3
-  note iv) is handled explicitly: the limit ``lambda -> lambda_min+`` is the
+  least-squares form. The hard case (``lambda* = lambda_min``) is
+  handled explicitly: the limit ``lambda -> lambda_min+`` is the
   box QP with the added equality ``u_1^T C^T W (A z - b) = 0``; when the
   search runs into the left edge of its bracket it is solved with SLSQP and
   compared with the search's best value; the smaller value wins.
@@ -62,7 +62,7 @@ import numpy as np
 import scipy.optimize as so
 
 #: Growth signs of the Droop parameters [rho_m, K_s, mu_bar, K_Q, K_sI, K_iI]:
-#: X grows with rho_m, mu_bar, K_iI and falls with K_s, K_Q, K_sI (SPEC section 3).
+#: X grows with rho_m, mu_bar, K_iI and falls with K_s, K_Q, K_sI.
 DROOP_SIGNS = (1, -1, 1, -1, -1, 1)
 
 # =============================================================================
@@ -594,7 +594,7 @@ def rrls_scipy(A, b, C, V, W, gamma, lo, hi, *, xatol=1e-5, delta_lo_rel=1e-12,
     [log(delta_lo_rel lambda_min), log(delta_hi)], where delta_hi comes from
     J(lambda) >= lambda gamma^2.
 
-    The hard case (SPEC section 3 note iv): as delta -> 0+ the top-eigenspace rows
+    The hard case: as delta -> 0+ the top-eigenspace rows
     force P_top z = q_top, so J(lambda_min+) is the box QP with that equality
     (and lambda_min gamma^2, and the other eigen-directions as usual). J is
     convex in lambda, so this limit can only be optimal when the search runs
@@ -769,10 +769,14 @@ class ScipyTrajectory:
     """Closed loop of :func:`simulate_scipy` (the fields of :class:`lrmpc_jax.Trajectory`).
 
     Attributes:
-        t: [steps+1] days; x: [steps+1, 3] plant states; u: [steps] applied inputs;
-        y: [steps] measured outputs; y_ref, u_ref: [steps]; error: [steps]
-        X(t_{k+1}) - y_ref[k]; info: the per-sample solutions; solve_time: [steps]
-        wall-clock seconds of each ``ctrl.solve``.
+        t: [steps+1] days.
+        x: [steps+1, 3] plant states.
+        u: [steps] applied inputs.
+        y: [steps] measured outputs.
+        y_ref, u_ref: [steps] references.
+        error: [steps] X(t_{k+1}) - y_ref[k].
+        info: the per-sample solutions.
+        solve_time: [steps] wall-clock seconds of each ``ctrl.solve``.
     """
 
     t: np.ndarray

@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import _checks
-from .integrate import step_sample
-from .linesearch import golden_section
+from ... import _checks
+from ...integrate import step_sample
+from ...solvers.linesearch import golden_section
 from .model import DROOP, droop_light_factor
 
 # ---------------------------------------------------------------- equilibrium
@@ -70,7 +70,7 @@ def equilibrium(prob, X_e, w=None, theta=None):
         >>> round(float(x_e[1]), 3), round(float(D_e), 4)
         (3.998, 0.7105)
     """
-    if prob.model.name != DROOP.name:
+    if prob.model != DROOP:
         raise ValueError("`equilibrium` implements the Droop model's closed form (77); "
                          f"got model {prob.model.name!r}")
     if _checks.is_concrete(X_e, w, theta):

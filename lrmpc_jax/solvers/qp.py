@@ -33,12 +33,11 @@ from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
-import numpy as np
-
-from . import _checks
-from . import _results as R_
+from .. import _checks
+from .. import _results as R_
 
 
 class QPSolution(NamedTuple):
@@ -104,6 +103,24 @@ def _grad(P, q, R, z, mu):
     return P @ z + q + R.T @ mu
 
 
+def blocking_bound(z, p, lo, hi, free):
+    """The first bound met along ``z + alpha p`` (alpha >= 0) by a free variable.
+
+    The ratio test of the primal active-set methods here (the box QP and the
+    minimax QP). ``z`` inside [lo, hi], ``free`` [n] bool (fixed variables never
+    block).
+
+    Returns:
+        ``(alpha, j, value)``: the step length to the first bound (``inf`` when
+        none blocks), the index of that variable and the bound it meets.
+    """
+    to_lo = jnp.where(free & (p < 0), (lo - z) / jnp.where(p < 0, p, -1.0), jnp.inf)
+    to_hi = jnp.where(free & (p > 0), (hi - z) / jnp.where(p > 0, p, 1.0), jnp.inf)
+    ratios = jnp.maximum(jnp.minimum(to_lo, to_hi), 0.0)
+    j = jnp.argmin(ratios)
+    return ratios[j], j, jnp.where(to_lo[j] <= to_hi[j], lo[j], hi[j])
+
+
 class _State(NamedTuple):
     z: jax.Array
     free: jax.Array
@@ -136,15 +153,11 @@ def solve_box_qp_core(P, q, lo, hi, R=None, s=None, d=None, z0=None, *, maxiter:
         z_hat, mu = _kkt_solve(Ps, qs, Rs, ss, ds, st.free, z_fixed)
         p = z_hat - st.z
         # blocking bounds along p (free variables only)
-        to_lo = jnp.where(st.free & (p < 0), (los - st.z) / jnp.where(p < 0, p, -1.0), jnp.inf)
-        to_hi = jnp.where(st.free & (p > 0), (his - st.z) / jnp.where(p > 0, p, 1.0), jnp.inf)
-        ratios = jnp.minimum(to_lo, to_hi)
-        j = jnp.argmin(ratios)
-        alpha = ratios[j]
+        alpha, j, bound_val = blocking_bound(st.z, p, los, his, st.free)
         blocked = alpha < 1.0
         # blocked step: move to the first bound and fix it
         z_b = st.z + jnp.clip(alpha, 0.0, 1.0) * p
-        z_b = z_b.at[j].set(jnp.where(to_lo[j] <= to_hi[j], los[j], his[j]))
+        z_b = z_b.at[j].set(bound_val)
         free_b = st.free.at[j].set(False)
         # full step: check the bound multipliers of the fixed variables
         g = _grad(Ps, qs, Rs, z_hat, mu)
@@ -173,7 +186,7 @@ def solve_box_qp_core(P, q, lo, hi, R=None, s=None, d=None, z0=None, *, maxiter:
     kkt = jnp.max(jnp.abs(sg(z) - jnp.clip(sg(z) - sg(g), los, his)))
     finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(mu))
     converged = st.done & finite
-    status = jnp.where(~finite, R_.NONFINITE, jnp.where(st.done, R_.SUCCESSFUL, R_.QP_NOT_CONVERGED)).astype(jnp.int32)
+    status = R_.select((~finite, R_.NONFINITE), (~st.done, R_.QP_NOT_CONVERGED))
     z = jnp.where(finite, z, z0)
     mu = jnp.where(finite, mu, 0.0)
     return QPSolution(z, mu, st.free, st.it, converged, kkt, status)

@@ -1,0 +1,1 @@
+"""The application layer: the ``lrmpc`` command line, the paper reproduction, reports and the benchmark suite."""

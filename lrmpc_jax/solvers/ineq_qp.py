@@ -1,0 +1,353 @@
+"""Exact dense QP with box bounds and linear inequalities: a dual active-set method.
+
+Solves::
+
+    min_z  1/2 z^T P z + q^T z    s.t.   lo <= z <= hi,   A z <= b
+
+with P [n, n] symmetric positive definite, A [m, n]; ``lo``/``hi`` may be
+``-inf``/``+inf`` and entries of ``b`` may be ``+inf`` (the row is then inactive).
+This is the QP subproblem of MPC with state / output constraints (condensed
+formulation: z the stacked inputs, A z <= b the predicted state constraints).
+
+Method (Goldfarb & Idnani 1983, "A numerically stable dual method for solving
+strictly convex quadratic programs", Math. Prog. 27). All constraints are
+stacked as rows ``c_i^T z <= d_i`` of ``C = [A; I; -I]``, ``d = [b; hi; -lo]``
+(M = m + 2n rows). With the Cholesky factor P = L L^T and w = L^T z the problem
+becomes ``min 1/2 |w|^2 + qh^T w`` s.t. ``ch_i^T w <= d_i`` with qh = L^-1 q,
+ch_i = L^-1 c_i. The iterate (w, u) is always optimal for the sub-problem of its
+active set S (stationarity w + qh + N_S u_S = 0, u_S >= 0, N_S linearly
+independent columns ch_i, i in S); the method starts at the unconstrained
+minimiser w = -qh, S = {} (no feasible start needed) and repeats:
+
+1. pick the most violated row p (largest s_p / |ch_p|, s_p = ch_p^T w - d_p);
+   none violated: optimal, stop;
+2. with the QR factorisation N_S = Q_1 R, the primal direction is
+   dw = -Q_2 Q_2^T ch_p (p's normal projected on the null space of N_S^T) and the
+   dual direction dr = -R^-1 Q_1^T ch_p;
+3. the full step t2 = s_p / |Q_2^T ch_p|^2 makes row p active; the partial step
+   t1 = min_{i: dr_i < 0} u_i / (-dr_i) keeps u >= 0;
+4. step t = min(t1, t2): w += t dw, u_S += t dr, u_p += t. If t = t2, add p to S;
+   else drop the blocking row (and continue with the same p). If dw = 0 (ch_p is
+   a combination of the active normals) and no dr_i < 0, the dual is unbounded:
+   the constraints are **infeasible**.
+
+The dual objective increases strictly on every step with t > 0, so (in exact
+arithmetic) the method is finite. Linearly dependent (redundant, duplicated)
+rows and lo == hi bounds are handled by the dependency test of step 4: a row
+whose normal lies in the span of the active ones is never added alongside them.
+The QR factorisation is recomputed from scratch each iteration (n x n, one
+LAPACK call): simpler and more accurate than the classical Givens updates, and
+cheap for n <= ~60.
+
+The loop is a ``lax.while_loop`` over fixed-size arrays (an ordered list of at
+most n active rows), so the solver is jittable and vmappable. The returned ``z``
+and multipliers are recomputed by one differentiable KKT solve on the final
+active set::
+
+    [ P     N_S ] [ z   ]   [ -q  ]
+    [ N_S^T  0  ] [ u_S ] = [ d_S ]        (LU, one step of iterative refinement)
+
+so gradients through the solver equal implicit differentiation of the KKT
+conditions with the active set held fixed (as :func:`lrmpc_jax.solvers.qp.solve_box_qp`).
+
+Status is reported, never raised: ``converged``, ``infeasible``, ``iterations``,
+``kkt_error`` (see :func:`kkt_residual`) and ``status`` (:mod:`lrmpc_jax._results`:
+SUCCESSFUL, MAX_STEPS_REACHED, NONFINITE, INFEASIBLE). When infeasible, ``z`` is
+the last iterate clipped to the box (finite, not a solution).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.scipy.linalg import lu_factor, lu_solve, solve_triangular
+
+from .. import _checks
+from .. import _results as R_
+
+
+class IneqQPSolution(NamedTuple):
+    """Result of :func:`solve_qp` (and of :func:`lrmpc_jax.solvers.admm_qp.solve_qp_admm`).
+
+    Attributes:
+        z: [n] minimiser.
+        y: [m] multipliers of the rows ``A z <= b`` (>= 0).
+        y_lo: [n] multipliers of ``z >= lo`` (>= 0).
+        y_hi: [n] multipliers of ``z <= hi`` (>= 0).
+            Stationarity: ``P z + q + A^T y + y_hi - y_lo = 0``.
+        active: [m] bool, rows of A in the final active set.
+        active_lo: [n] bool, lower bounds in the final active set.
+        active_hi: [n] bool, upper bounds in the final active set.
+        iterations: iterations used (active-set changes, or ADMM iterations).
+        converged: bool, solved to tolerance (and feasible).
+        infeasible: bool, the constraints were detected to be infeasible.
+        kkt_error: scaled KKT residual, see :func:`kkt_residual`.
+        status: int32 status code (:mod:`lrmpc_jax._results`).
+    """
+
+    z: jax.Array
+    y: jax.Array
+    y_lo: jax.Array
+    y_hi: jax.Array
+    active: jax.Array
+    active_lo: jax.Array
+    active_hi: jax.Array
+    iterations: jax.Array
+    converged: jax.Array
+    infeasible: jax.Array
+    kkt_error: jax.Array
+    status: jax.Array
+
+
+def stack_constraints(A, b, lo, hi):
+    """All constraints as rows ``C z <= d``: ``C = [A; I; -I]``, ``d = [b; hi; -lo]``."""
+    n = A.shape[1]
+    eye = jnp.eye(n, dtype=A.dtype)
+    return jnp.concatenate([A, eye, -eye], axis=0), jnp.concatenate([b, hi, -lo])
+
+
+def kkt_residual(P, q, A, b, lo, hi, z, y, y_lo, y_hi):
+    """Scaled KKT residual of ``(z, y, y_lo, y_hi)``: the max of four relative terms.
+
+    - stationarity ``|P z + q + A^T y + y_hi - y_lo|_inf / (1 + max(|Pz|, |q|, |A^T y|, |y_hi - y_lo|)_inf)``;
+    - primal feasibility ``max_i max(0, c_i z - d_i) / (1 + |c_i z| + |d_i|)`` over all rows
+      ``C = [A; I; -I]``, ``d = [b; hi; -lo]`` (rows with infinite ``d`` are skipped);
+    - complementarity ``max_i u_i |c_i z - d_i| / ((1 + |u|_inf)(1 + |c_i z| + |d_i|))``;
+    - dual feasibility ``max(0, -min u) / (1 + |u|_inf)``, u = [y; y_hi; y_lo].
+    """
+    C, d = stack_constraints(A, b, lo, hi)
+    u = jnp.concatenate([y, y_hi, y_lo])
+    Pz = P @ z
+    Aty = A.T @ y
+    dy = y_hi - y_lo
+    g = Pz + q + Aty + dy
+    ninf = lambda v: jnp.max(jnp.abs(v), initial=0.0)
+    stat = ninf(g) / (1.0 + jnp.maximum(jnp.maximum(ninf(Pz), ninf(q)), jnp.maximum(ninf(Aty), ninf(dy))))
+    fin = jnp.isfinite(d)
+    Cz = C @ z
+    d0 = jnp.where(fin, d, 0.0)
+    s = jnp.where(fin, Cz - d0, 0.0)
+    rs = 1.0 + jnp.abs(Cz) + jnp.abs(d0)
+    prim = jnp.max(jnp.maximum(s, 0.0) / rs, initial=0.0)
+    unorm = 1.0 + ninf(u)
+    comp = jnp.max(jnp.abs(u * s) / rs, initial=0.0) / unorm
+    dual = jnp.maximum(0.0, -jnp.min(u, initial=0.0)) / unorm
+    return jnp.maximum(jnp.maximum(stat, prim), jnp.maximum(comp, dual))
+
+
+class _State(NamedTuple):
+    w: jax.Array  # [n] iterate in w = L^T z coordinates
+    act: jax.Array  # [n] int, active rows in slot order, -1 padding
+    u: jax.Array  # [n] multipliers of the active slots
+    k: jax.Array  # number of active rows
+    p: jax.Array  # row being added (-1: none)
+    up: jax.Array  # its partial multiplier
+    it: jax.Array
+    done: jax.Array
+    infeasible: jax.Array
+
+
+def _kkt_active(P, q, C, d, act, k):
+    """Differentiable solve of the equality-constrained KKT system of the active slots."""
+    n = P.shape[0]
+    slot = jnp.arange(n) < k
+    idx = jnp.where(slot, act, 0)
+    N = jnp.where(slot[None, :], C[idx].T, 0.0)  # [n, n], column j = c_{act[j]}
+    dS = jnp.where(slot, d[idx], 0.0)
+    K = jnp.block([[P, N], [N.T, -jnp.diag(jnp.where(slot, 0.0, 1.0))]])
+    rhs = jnp.concatenate([-q, dS])
+    lu = lu_factor(K)
+    sol = lu_solve(lu, rhs)
+    sol = sol + lu_solve(lu, rhs - K @ sol)  # one step of iterative refinement
+    return sol[:n], jnp.where(slot, sol[n:], 0.0)
+
+
+def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12):
+    """Jit/vmap-friendly :func:`solve_qp` (no input checks); see the module docstring.
+
+    ``A`` may have zero rows (box-only QP). ``maxiter`` defaults to ``3 (m + 2n) + 20``.
+    """
+    n = P.shape[0]
+    m = A.shape[0]
+    M = m + 2 * n
+    dtype = P.dtype
+    maxiter = 3 * M + 20 if maxiter is None else int(maxiter)
+    sg = lax.stop_gradient
+    Ps, qs, As, bs, los, his = (sg(x) for x in (P, q, A, b, lo, hi))
+
+    C, d = stack_constraints(As, bs, los, his)
+    L = jnp.linalg.cholesky(Ps)
+    Ch = solve_triangular(L, C.T, lower=True).T  # [M, n] rows L^-1 c_i
+    qh = solve_triangular(L, qs, lower=True)
+    nrm = jnp.linalg.norm(Ch, axis=1)
+    nrm_safe = jnp.where(nrm > 0, nrm, 1.0)
+    dabs = jnp.where(jnp.isfinite(d), jnp.abs(d), jnp.inf)
+    eps = jnp.finfo(dtype).eps
+    dep_tol = 1e-11
+    ar = jnp.arange(n)
+
+    def cond(st):
+        return (~st.done) & (st.it < maxiter)
+
+    def body(st):
+        slot = ar < st.k
+        is_act = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
+        # 1. choose the row to add (or continue with the one in progress)
+        s = Ch @ st.w - d
+        thr = tol * (nrm * (1.0 + jnp.linalg.norm(st.w)) + dabs)
+        viol = (s > thr) & ~is_act
+        score = jnp.where(viol, s / nrm_safe, -jnp.inf)
+        p_new = jnp.argmax(score).astype(st.p.dtype)
+        need_new = st.p < 0
+        finished = need_new & ~jnp.any(viol)
+        p = jnp.where(need_new, p_new, st.p)
+        up = jnp.where(need_new, 0.0, st.up)
+        # 2. directions from the QR factorisation of the active normals
+        cp = Ch[p]
+        Nh = jnp.where(slot[None, :], Ch[jnp.where(slot, st.act, 0)].T, 0.0)
+        Q, Rm = jnp.linalg.qr(Nh)
+        dv = Q.T @ cp
+        d2 = jnp.where(slot, 0.0, dv)
+        dw = -(Q @ d2)
+        Rs = jnp.where(slot[:, None] & slot[None, :], Rm, 0.0) + jnp.diag(jnp.where(slot, 0.0, 1.0))
+        dr = -jnp.where(slot, solve_triangular(Rs, jnp.where(slot, dv, 0.0), lower=False), 0.0)
+        nz = d2 @ d2
+        dependent = jnp.sqrt(nz) <= dep_tol * nrm[p]
+        # 3. step lengths
+        t2 = jnp.where(dependent, jnp.inf, s[p] / jnp.where(dependent, 1.0, nz))
+        rtol = 100.0 * eps * (1.0 + jnp.max(jnp.abs(dr)))
+        block = slot & (dr < -rtol)
+        ratios = jnp.where(block, st.u / jnp.where(block, -dr, 1.0), jnp.inf)
+        l = jnp.argmin(ratios).astype(st.p.dtype)
+        t1 = ratios[l]
+        infeasible = (~finished) & dependent & ~jnp.isfinite(t1)
+        full = t2 <= t1
+        t = jnp.minimum(t1, t2)
+        t = jnp.where(finished | infeasible, 0.0, t)
+        # 4. take the step, then add p or drop l
+        w = st.w + jnp.where(dependent, 0.0, t) * dw
+        u = jnp.maximum(st.u + t * dr, 0.0) * slot
+        up = up + t
+        # add
+        kk = jnp.minimum(st.k, n - 1)
+        act_add = st.act.at[kk].set(p)
+        u_add = u.at[kk].set(up)
+        # drop (shift the slots after l one to the left)
+        src = jnp.where(ar >= l, ar + 1, ar)
+        act_drop = jnp.where(src < n, st.act[jnp.minimum(src, n - 1)], -1)
+        u_drop = jnp.where(src < n, u[jnp.minimum(src, n - 1)], 0.0)
+        moving = ~(finished | infeasible)
+        add = moving & full
+        drop = moving & ~full
+        act = jnp.where(add, act_add, jnp.where(drop, act_drop, st.act))
+        u = jnp.where(add, u_add, jnp.where(drop, u_drop, u))
+        k = st.k + add.astype(st.k.dtype) - drop.astype(st.k.dtype)
+        p_next = jnp.where(add | ~moving, -1, p)
+        up_next = jnp.where(add | ~moving, 0.0, up)
+        return _State(w, act, u, k, p_next, up_next, st.it + moving.astype(st.it.dtype), finished | infeasible,
+                      infeasible)
+
+    i32 = jnp.int32
+    st0 = _State(-qh, -jnp.ones(n, i32), jnp.zeros(n, dtype), jnp.asarray(0, i32), jnp.asarray(-1, i32),
+                 jnp.asarray(0.0, dtype), jnp.asarray(0, i32), jnp.asarray(False), jnp.asarray(False))
+    st = lax.while_loop(cond, body, st0)
+
+    # Final differentiable KKT solve on the active set (implicit differentiation).
+    Cd, dd = stack_constraints(A, b, lo, hi)
+    z, uS = _kkt_active(P, q, Cd, dd, st.act, st.k)
+    slot = ar < st.k
+    uM = jnp.zeros(M, dtype).at[jnp.where(slot, st.act, M)].add(uS, mode="drop")
+    actM = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
+    act_hi, act_lo = actM[m:m + n], actM[m + n:]
+    z = jnp.where(act_hi, hi, jnp.where(act_lo, lo, jnp.clip(z, lo, hi)))
+    y, y_hi, y_lo = (jnp.maximum(v, 0.0) for v in (uM[:m], uM[m:m + n], uM[m + n:]))
+
+    finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(uM))
+    z_last = jnp.clip(solve_triangular(L.T, st.w, lower=False), los, his)
+    z_last = jnp.where(jnp.isfinite(z_last), z_last, jnp.clip(jnp.zeros(n, dtype), los, his))
+    bad = st.infeasible | ~finite
+    z = jnp.where(bad, sg(z_last), z)
+    y, y_lo, y_hi = (jnp.where(bad, jnp.zeros_like(v), v) for v in (y, y_lo, y_hi))
+    kkt = kkt_residual(Ps, qs, As, bs, los, his, sg(z), sg(y), sg(y_lo), sg(y_hi))
+    converged = st.done & ~st.infeasible & finite
+    status = R_.select((st.infeasible, R_.INFEASIBLE), (~finite, R_.NONFINITE), (~st.done, R_.MAX_STEPS_REACHED))
+    return IneqQPSolution(z, y, y_lo, y_hi, actM[:m], act_lo, act_hi, st.it, converged, st.infeasible, kkt, status)
+
+
+_solve_qp_jit = jax.jit(solve_qp_core, static_argnames=("maxiter", "tol"))
+
+
+def validate_qp(P, q, A, b, lo, hi):
+    """Check concrete inputs of the QP; return them as float64 arrays (A, b: empty when None).
+
+    Raises:
+        ValueError: naming the argument (shape, NaN, P not symmetric positive definite,
+            ``-inf`` in ``b``, ``lo > hi``, ``lo = +inf`` or ``hi = -inf``).
+    """
+    P_ = _checks.check_array("P", P, ndim=2)
+    n = P_.shape[0]
+    if P_.shape != (n, n):
+        raise ValueError(f"`P` must be a square matrix, got shape {P_.shape}")
+    _checks.check_psd("P", P_, strict=True)
+    q_ = _checks.check_array("q", q, (n,))
+    if A is None:
+        if b is not None:
+            raise ValueError("`b` given without `A`")
+        A_, b_ = np.zeros((0, n)), np.zeros(0)
+    else:
+        A_ = _checks.check_array("A", A, ndim=2)
+        if A_.shape[1] != n:
+            raise ValueError(f"`A` must have shape (m, {n}), got {A_.shape}")
+        b_ = _checks.check_array("b", b, (A_.shape[0],), finite=False)
+        if np.isnan(b_).any() or (b_ == -np.inf).any():
+            raise ValueError("`b` must not contain NaN or -inf (+inf marks an inactive row)")
+    lo_ = -np.full(n, np.inf) if lo is None else _checks.check_array("lo", lo, (n,), finite=False)
+    hi_ = np.full(n, np.inf) if hi is None else _checks.check_array("hi", hi, (n,), finite=False)
+    if np.isnan(lo_).any() or (lo_ == np.inf).any():
+        raise ValueError("`lo` must not contain NaN or +inf")
+    if np.isnan(hi_).any() or (hi_ == -np.inf).any():
+        raise ValueError("`hi` must not contain NaN or -inf")
+    _checks.check_bounds("lo", lo_, "hi", hi_, strict=False)
+    return P_, q_, A_, b_, lo_, hi_
+
+
+def _as_f64(P, q, A, b, lo, hi):
+    n = jnp.shape(P)[0]
+    f = lambda a: jnp.asarray(a, jnp.float64)
+    A = jnp.zeros((0, n)) if A is None else f(A)
+    b = jnp.zeros((A.shape[0],)) if b is None else f(b)
+    lo = jnp.full(n, -jnp.inf) if lo is None else f(lo)
+    hi = jnp.full(n, jnp.inf) if hi is None else f(hi)
+    return f(P), f(q), A, b, lo, hi
+
+
+def solve_qp(P, q, A=None, b=None, lo=None, hi=None, *, maxiter: Optional[int] = None,
+             tol: float = 1e-12) -> IneqQPSolution:
+    """Solve ``min 1/2 z'Pz + q'z  s.t.  lo <= z <= hi, A z <= b`` exactly (dual active set).
+
+    Args:
+        P: [n, n] symmetric positive definite.
+        q: [n].
+        A: [m, n] constraint rows (``None``: box-only QP); b: [m] (``+inf``: row inactive).
+        lo, hi: [n] bounds (``lo <= hi``; ``-inf``/``+inf`` allowed; ``None``: unbounded).
+        maxiter: active-set iteration limit (default ``3 (m + 2n) + 20``).
+        tol: relative tolerance on the constraint violation.
+
+    Returns:
+        :class:`IneqQPSolution`. Inputs are validated when concrete (``ValueError``
+        naming the argument); under ``jit``/``vmap`` use :func:`solve_qp_core`.
+
+    Examples:
+        >>> import jax.numpy as jnp
+        >>> from lrmpc_jax.solvers.ineq_qp import solve_qp
+        >>> sol = solve_qp(jnp.eye(2), jnp.array([-2.0, -2.0]), jnp.array([[1.0, 1.0]]), jnp.array([1.0]))
+        >>> sol.z.tolist(), sol.y.tolist(), int(sol.status)
+        ([0.5, 0.5], [1.5], 0)
+    """
+    if _checks.is_concrete(P, q, A, b, lo, hi):
+        P, q, A, b, lo, hi = validate_qp(P, q, A, b, lo, hi)
+    return _solve_qp_jit(*_as_f64(P, q, A, b, lo, hi), maxiter=maxiter, tol=tol)
