@@ -3,34 +3,41 @@
 A :class:`Model` bundles the right-hand side, the output map and the sizes.
 Everything downstream (integrator, sensitivities, controllers, simulator) only
 uses this interface, so any user ODE with the signature
-``rhs(x: [nx], u: scalar, w: [nw], theta: [ntheta]) -> [nx]`` and
-``output(x: [nx]) -> scalar`` works. The paper's Droop photobioreactor is one
+``rhs(x: [nx], u: [nu], w: [nw], theta: [ntheta]) -> [nx]`` and
+``output(x: [nx]) -> [ny]`` works. With one input (``nu = 1``) ``u`` is a
+scalar, with one output (``ny = 1``) ``output`` returns a scalar: the paper's
+single-input single-output case keeps its scalar signature. The paper's Droop photobioreactor is one
 such model, in :mod:`lrmpc_jax.cases.droop`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Optional, Tuple
+from collections.abc import Callable
+from typing import Optional, Union
 
-import jax.numpy as jnp
 import numpy as np
 
 
 @dataclasses.dataclass(frozen=True)
 class Model:
-    """A single-input single-output ODE model (hashable, used as a static field).
+    """An ODE model with its output map (hashable, used as a static field).
 
     Attributes:
-        rhs: ``rhs(x [nx], u scalar, w [nw], theta [ntheta]) -> dx/dt [nx]``.
-        output: ``output(x [nx]) -> y`` scalar.
+        rhs: ``rhs(x [nx], u, w [nw], theta [ntheta]) -> dx/dt [nx]``, ``u`` a scalar
+            when ``nu == 1`` and an [nu] vector otherwise.
+        output: ``output(x [nx]) -> y``, a scalar when ``ny == 1``, else [ny].
         nx, nw, ntheta: sizes.
+        nu, ny: numbers of inputs and outputs (default 1 each).
         state_names, theta_names, w_names: labels for plots and errors.
         state_lower: elementwise lower limits of a physical state (``-inf`` for none).
         state_strict: which lower limits are strict (``Q > 0``) rather than ``>=``.
         theta_increases_output: optional signs (+1/-1) per parameter telling in which
             direction the output grows (used by the RNMPC "extremes" scenarios).
-        measured_output_index: which state entry the noisy measurement replaces.
+        measured_output_index: which state entry the noisy measurement replaces in
+            what the controller sees (an int for ``ny == 1``; a tuple of ``ny``
+            state indices when the outputs are states; ``None``: the controller sees
+            the exact state, the noise only enters the recorded measurements).
         theta_positive: the parameters are physical only when > 0 (drawn or given
             plant parameters are then checked).
         name: a label for reports (nothing in the library branches on it).
@@ -41,15 +48,31 @@ class Model:
     nx: int
     nw: int
     ntheta: int
-    state_names: Tuple[str, ...] = ()
-    theta_names: Tuple[str, ...] = ()
-    w_names: Tuple[str, ...] = ()
-    state_lower: Tuple[float, ...] = ()
-    state_strict: Tuple[bool, ...] = ()
-    theta_increases_output: Optional[Tuple[int, ...]] = None
-    measured_output_index: int = 0
+    nu: int = 1
+    ny: int = 1
+    state_names: tuple[str, ...] = ()
+    theta_names: tuple[str, ...] = ()
+    w_names: tuple[str, ...] = ()
+    state_lower: tuple[float, ...] = ()
+    state_strict: tuple[bool, ...] = ()
+    theta_increases_output: Optional[tuple[int, ...]] = None
+    measured_output_index: Optional[Union[int, tuple[int, ...]]] = 0
     theta_positive: bool = False
     name: str = "model"
+
+    def __post_init__(self):
+        for name in ("nx", "nw", "ntheta", "nu", "ny"):
+            v = getattr(self, name)
+            lo = 0 if name in ("nw", "ntheta") else 1
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"`{name}` must be an integer >= {lo}, got {v!r}")
+        if not callable(self.rhs) or not callable(self.output):
+            raise ValueError("`rhs` and `output` must be functions")
+        mi = self.measured_output_index
+        if isinstance(mi, tuple) and (len(mi) != self.ny or not all(0 <= i < self.nx for i in mi)):
+            raise ValueError(f"`measured_output_index` must hold {self.ny} state indices < {self.nx}, got {mi!r}")
+        if isinstance(mi, (int, np.integer)) and not 0 <= mi < self.nx:
+            raise ValueError(f"`measured_output_index` must be a state index < {self.nx}, got {mi!r}")
 
     def check_state(self, name: str, x) -> None:
         """Raise ``ValueError`` if the concrete state ``x`` is non-physical."""

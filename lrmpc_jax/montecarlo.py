@@ -9,7 +9,8 @@ mesh (``jax.sharding``) with no change to the caller's code.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, NamedTuple, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple, Union
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +19,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _checks
 from .simulate import _as_sequence, check_estimator, check_integral_gain, simulate_core
-
 
 #: runs per jitted call above which ``chunk_size="auto"`` splits a study (measured: per-run
 #: time is lowest for batches of ~100-250 runs on a 2-core CPU; larger ones spill the caches)
@@ -33,9 +33,10 @@ class MonteCarloResult(NamedTuple):
         t, x, u, y, y_ref, u_ref, error, info, y_ref_shift, x_seen: as in ``Trajectory``, shape
             [n_runs, ...].
         theta: [n_runs, ntheta] plant parameters of each run.
-        mean_error: [n_runs] mean over the horizon of output - reference.
-        rms_error: [n_runs] RMS of output - reference.
-        max_abs_error: [n_runs] max |output - reference|.
+        mean_error: [n_runs] mean over the run of output - reference ([n_runs, ny] for
+            several outputs, per output).
+        rms_error: [n_runs] RMS of output - reference (per output likewise).
+        max_abs_error: [n_runs] max |output - reference| (per output likewise).
         failures: [n_runs] samples whose solve did not converge.
         fallbacks: [n_runs] samples where the safe fallback input was applied.
     """
@@ -76,8 +77,8 @@ def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fa
                            integral_gain=integral_gain, estimator=estimator)
         e = tr.error
         return MonteCarloResult(
-            *tr, theta=theta, mean_error=jnp.mean(e), rms_error=jnp.sqrt(jnp.mean(e * e)),
-            max_abs_error=jnp.max(jnp.abs(e)), failures=jnp.sum(~tr.info.converged),
+            *tr, theta=theta, mean_error=jnp.mean(e, axis=0), rms_error=jnp.sqrt(jnp.mean(e * e, axis=0)),
+            max_abs_error=jnp.max(jnp.abs(e), axis=0), failures=jnp.sum(~tr.info.converged),
             fallbacks=jnp.sum(tr.info.fallback))
 
     return jax.vmap(one)(thetas, keys)
@@ -184,8 +185,8 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         u_ref, y_ref = default_references(prob, steps)[:2]
     elif u_ref is None or y_ref is None:
         raise ValueError("give both `u_ref` and `y_ref`, or neither (the problem's default references)")
-    u_ref = _as_sequence("u_ref", u_ref, steps + prob.Np)
-    y_ref = _as_sequence("y_ref", y_ref, steps + prob.Np)
+    u_ref = _as_sequence("u_ref", u_ref, steps + prob.Np, prob.model.nu)
+    y_ref = _as_sequence("y_ref", y_ref, steps + prob.Np, prob.model.ny)
     x0 = prob.x0 if x0 is None else x0
     _checks.check_array("x0", x0, (prob.model.nx,))
     prob.model.check_state("x0", x0)
@@ -224,7 +225,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             ks = jax.device_put(ks, sh)
         out = _run_batch_jit(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain,
                              estimator)
-        pieces.append(jax.tree_util.tree_map(lambda a: a[:m], out) if pad else out)
+        pieces.append(jax.tree_util.tree_map(lambda a, m=m: a[:m], out) if pad else out)
     if len(pieces) == 1:
         return pieces[0]
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *pieces)

@@ -1,4 +1,4 @@
-"""Sensitivities of the prediction: G_nom, G_theta, G_u by ``jax.jacfwd`` (SPEC section 3).
+"""Sensitivities of the prediction: G_nom, G_theta, G_u by ``jax.jacfwd`` (paper (17)-(24)).
 
     Y(x_k, u, theta) ~ G_nom + G_theta (theta - theta_nom) + G_u (u - u_ref)
 
@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-
-from . import _checks
 from jax import lax
 
-from .integrate import predict, rk4_step, rollout, step_sample  # noqa: F401
+from . import _checks
+from .integrate import predict, rk4_step, rollout, step_sample
 
 
 def substep_states(model, x, u_seq, w, theta, Td: float, n_sub: int):
@@ -77,8 +76,8 @@ def sample_jacobians(prob, x, u_seq, w=None, theta=None, *, wrt_theta=True):
     With ``wrt_theta=False`` only (x, u) are differentiated and T is zero.
 
     Returns:
-        ys [Np] outputs, xs [Np, nx] states, A [Np, nx, nx] = dg/dx,
-        B [Np, nx] = dg/du, T [Np, nx, ntheta] = dg/dtheta.
+        ys [Np] ([Np, ny]) outputs, xs [Np, nx] states, A [Np, nx, nx] = dg/dx,
+        B [Np, nx] ([Np, nx, nu]) = dg/du, T [Np, nx, ntheta] = dg/dtheta.
     """
     theta = prob.theta_nom if theta is None else theta
     w = prob.w if w is None else w
@@ -92,51 +91,71 @@ def jacobians_along(prob, xsub, u_seq, w=None, theta=None, *, wrt_theta=True):
     recorded rollout ``xsub`` [Np, n_sub, nx] (from :func:`substep_states`).
 
     Lets an iterative solver that has already rolled out at u (e.g. in its line
-    search) linearise there without integrating again.
+    search) linearise there without integrating again. ``u_seq`` is [Np] (one
+    input) or [Np, nu]; B is [Np, nx] or [Np, nx, nu] accordingly.
     """
     model = prob.model
     theta = prob.theta_nom if theta is None else theta
     w = prob.w if w is None else w
     nx, nth = model.nx, theta.shape[0]
+    nu = model.nu
     Np = u_seq.shape[0]
 
     def step_jac(xj, uj):
         def g(v):
-            th = v[nx + 1:] if wrt_theta else theta
-            return rk4_step(model.rhs, v[:nx], v[nx], w, th, prob.Td)
+            th = v[nx + nu:] if wrt_theta else theta
+            u = v[nx] if nu == 1 else v[nx:nx + nu]
+            return rk4_step(model.rhs, v[:nx], u, w, th, prob.Td)
 
-        v0 = jnp.concatenate([xj, uj[None], theta] if wrt_theta else [xj, uj[None]])
+        uv = uj[None] if nu == 1 else uj
+        v0 = jnp.concatenate([xj, uv, theta] if wrt_theta else [xj, uv])
         J = jax.jacfwd(g)(v0)
         return J[:, :nx], J[:, nx:]
 
     # substep-major layout [n_sub, Np, ...] for the composition
     X = jnp.swapaxes(xsub, 0, 1)
-    Uv = jnp.broadcast_to(u_seq[None, :], (prob.n_sub, Np))
+    Uv = jnp.broadcast_to(u_seq[None], (prob.n_sub,) + u_seq.shape)
     Phi, Psi = jax.vmap(jax.vmap(step_jac))(X, Uv)
     S = _compose(Phi, Psi)
-    A, B = S[:, :, :nx], S[:, :, nx]
-    T = S[:, :, nx + 1:] if wrt_theta else jnp.zeros((Np, nx, nth), S.dtype)
+    A = S[:, :, :nx]
+    B = S[:, :, nx] if nu == 1 else S[:, :, nx:nx + nu]
+    T = S[:, :, nx + nu:] if wrt_theta else jnp.zeros((Np, nx, nth), S.dtype)
     return A, B, T
 
 
-def chain_sensitivities(prob, xs, A, B, T):
-    """Chain the one-sample Jacobians into G_u [Np, Np] and G_theta [Np, ntheta].
+def chain_sensitivities(prob, xs, A, B, T, *, states=False):
+    """Chain the one-sample Jacobians into G_u and G_theta.
 
     dx_{j+1} = A_j dx_j + B_j du_j + T_j dtheta, and dy = C_j dx with C_j the
-    output Jacobian (``jax.jacfwd`` of the output map).
+    output Jacobian (``jax.jacfwd`` of the output map). Rows and columns are
+    stage-major and flat: G_u is [Np ny, Np nu] and G_theta [Np ny, ntheta]
+    ([Np, Np] and [Np, ntheta] for one input and one output).
+
+    With ``states=True`` also returns the state sensitivities (X_u [Np nx, Np nu],
+    X_theta [Np nx, ntheta]) of x_{k+1..k+Np}, for state constraints.
     """
     Np = A.shape[0]
     nx, nth = T.shape[1], T.shape[2]
-    Cs = jax.vmap(jax.jacfwd(prob.model.output))(xs)  # [Np, nx]
+    nu, ny = prob.model.nu, prob.model.ny
+    Cs = jax.vmap(jax.jacfwd(prob.model.output))(xs)  # [Np, nx] (ny = 1) or [Np, ny, nx]
 
     def body(c, k):
         Su, St = c
-        Su = A[k] @ Su + jnp.zeros((nx, Np), A.dtype).at[:, k].set(B[k])
+        if nu == 1:
+            Su = A[k] @ Su + jnp.zeros((nx, Np), A.dtype).at[:, k].set(B[k])
+        else:
+            Su = A[k] @ Su + lax.dynamic_update_slice(jnp.zeros((nx, Np * nu), A.dtype), B[k], (0, k * nu))
         St = A[k] @ St + T[k]
-        return (Su, St), (Cs[k] @ Su, Cs[k] @ St)
+        out = (Cs[k] @ Su, Cs[k] @ St)
+        return (Su, St), (out + (Su, St) if states else out)
 
-    init = (jnp.zeros((nx, Np), A.dtype), jnp.zeros((nx, nth), A.dtype))
-    _, (G_u, G_theta) = lax.scan(body, init, jnp.arange(Np))
+    init = (jnp.zeros((nx, Np * nu), A.dtype), jnp.zeros((nx, nth), A.dtype))
+    _, outs = lax.scan(body, init, jnp.arange(Np))
+    G_u, G_theta = outs[0], outs[1]
+    if ny > 1:
+        G_u, G_theta = G_u.reshape(Np * ny, Np * nu), G_theta.reshape(Np * ny, nth)
+    if states:
+        return G_u, G_theta, outs[2].reshape(Np * nx, Np * nu), outs[3].reshape(Np * nx, nth)
     return G_u, G_theta
 
 
@@ -161,9 +180,9 @@ def check_mpc_inputs(prob, x, u_ref=None, y_ref=None, w=None, *, x_name="x"):
     _checks.check_array(x_name, x, (prob.model.nx,))
     prob.model.check_state(x_name, x)
     if u_ref is not None:
-        _checks.check_array("u_ref", u_ref, (prob.Np,))
+        _checks.check_array("u_ref", u_ref, prob.u_shape)
     if y_ref is not None:
-        _checks.check_array("y_ref", y_ref, (prob.Np,))
+        _checks.check_array("y_ref", y_ref, prob.y_shape)
     if w is not None:
         _checks.check_array("w", w, (prob.model.nw,))
 
@@ -174,12 +193,13 @@ def linearize(prob, x, u_ref, w=None):
     Args:
         prob: the :class:`~lrmpc_jax.problem.Problem`.
         x: [nx] current state.
-        u_ref: [Np] input sequence to linearise around.
+        u_ref: [Np] (one input) or [Np, nu] input sequence to linearise around.
         w: [nw] exogenous inputs (default ``prob.w``).
 
     Returns:
-        (G_nom [Np], G_theta [Np, ntheta], G_u [Np, Np]); G_u is lower triangular
-        (causality).
+        (G_nom, G_theta, G_u): the predicted outputs ([Np] or [Np, ny]) and the flat
+        stage-major sensitivities G_theta [Np ny, ntheta], G_u [Np ny, Np nu]; G_u is
+        block lower triangular (causality).
 
     Examples:
         >>> import lrmpc_jax as lj, jax.numpy as jnp

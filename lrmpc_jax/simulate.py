@@ -28,9 +28,9 @@ loop, bit for bit.
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from functools import partial
-from typing import Any, Callable, NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -71,16 +71,20 @@ class Trajectory(NamedTuple):
     x_seen: Any
 
 
-def _as_sequence(name, v, n):
-    """Scalar -> constant sequence of length n; sequence -> checked."""
+def _as_sequence(name, v, n, width=1):
+    """A reference sequence of ``n`` samples: [n] (width 1) or [n, width].
+
+    A scalar (or, for width > 1, a [width] vector) is a constant sequence;
+    a sequence is checked."""
+    shape = (n,) if width == 1 else (n, width)
     if _checks.is_concrete(v):
         a = np.asarray(v, dtype=np.float64)
-        if a.ndim == 0:
-            a = np.full(n, float(a))
-        _checks.check_array(name, a, (n,))
+        if a.ndim == 0 or (width > 1 and a.shape == (width,)):
+            a = np.broadcast_to(a, shape).copy()
+        _checks.check_array(name, a, shape)
         return jnp.asarray(a)
     v = jnp.asarray(v, jnp.float64)
-    return jnp.broadcast_to(v, (n,)) if v.ndim == 0 else v
+    return jnp.broadcast_to(v, shape) if v.ndim < len(shape) else v
 
 
 def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Optional[Callable] = None,
@@ -91,16 +95,17 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
     Args:
         ctrl: an MPC controller (NMPC, RNMPC, LRMPC, ...).
         x0: [nx] initial plant state.
-        u_ref, y_ref: [steps + Np] reference sequences (sample k sees [k, k+Np)),
-            or scalars for constant references.
+        u_ref, y_ref: reference sequences of ``steps + Np`` samples ([steps + Np] for one
+            input/output, else [steps + Np, nu] / [steps + Np, ny]; sample k sees
+            [k, k+Np)), or constants (a scalar, or one [nu] / [ny] vector).
         steps: number of samples (static).
         theta_plant: [ntheta] plant parameters (default theta_nom).
         light: ``None`` (the plant uses the model's w) or a function ``t -> I``.
         key: PRNG key for the measurement noise (default ``PRNGKey(0)``).
-        noise_std: standard deviation of the noise on the measured output (0: off).
+        noise_std: standard deviation of the noise on the measured output(s) (0: off).
         fallback: ``"nonfinite"`` (default; the controller's own safe input) or
             ``"unconverged"`` (also apply u_ref[k] when a solve did not converge).
-        integral_gain: K_I >= 0 (1/day) of the offset-free integral action (see the
+        integral_gain: K_I >= 0 (1 / the model's time unit) of the offset-free integral action (see the
             module docstring); 0 (default) turns it off. Traced: it can be vmapped
             over or differentiated.
         estimator: ``None`` (default: the controller sees the measured output and the
@@ -127,8 +132,8 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
     if light is not None and not callable(light):
         raise ValueError("`light` must be None or a function t -> I")
     n = steps + prob.Np
-    u_ref = _as_sequence("u_ref", u_ref, n)
-    y_ref = _as_sequence("y_ref", y_ref, n)
+    u_ref = _as_sequence("u_ref", u_ref, n, prob.model.nu)
+    y_ref = _as_sequence("y_ref", y_ref, n, prob.model.ny)
     if _checks.is_concrete(x0):
         _checks.check_array("x0", x0, (prob.model.nx,))
         prob.model.check_state("x0", x0)
@@ -154,6 +159,8 @@ def check_estimator(estimator, prob):
         if not callable(getattr(estimator, m, None)):
             raise ValueError(f"`estimator` must be None or a filter with init/predict/update (e.g. lj.EKF), "
                              f"got {type(estimator).__name__}")
+    if prob.model.ny > 1:
+        raise ValueError("`estimator`: the EKF in the loop supports models with one output (ny = 1)")
     est_prob = getattr(estimator, "prob", None)
     if est_prob is not None and est_prob.model.nx != prob.model.nx:
         raise ValueError(f"`estimator` is for a model with {est_prob.model.nx} states, the controller's has "
@@ -183,7 +190,8 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
     Np, Ts = prob.Np, prob.Ts
     idx = jnp.arange(steps)[:, None] + jnp.arange(Np)[None, :]
     U_ref, Y_ref = u_ref[idx], y_ref[idx]
-    noise = noise_std * jax.random.normal(key, (steps,), dtype=jnp.float64)
+    y_tail = () if model.ny == 1 else (model.ny,)
+    noise = noise_std * jax.random.normal(key, (steps,) + y_tail, dtype=jnp.float64)
     ts = Ts * jnp.arange(steps + 1, dtype=jnp.float64)
     mi = model.measured_output_index
 
@@ -196,17 +204,20 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
         k, e, ur, yr, yt = inp
         y = model.output(x) + e
         if estimator is None:
-            x_meas = x.at[mi].set(y)
+            if mi is None:  # state feedback: the noise enters only the recorded measurement
+                x_meas = x
+            else:
+                x_meas = x.at[mi if isinstance(mi, int) else jnp.asarray(mi)].set(y)
         else:  # soft sensor: propagate with the last applied input (not before the first sample), then correct
             pred = estimator.predict(est, u_prev)
             est = jax.tree_util.tree_map(lambda a, b: jnp.where(k > 0, a, b), pred, est)
             est = estimator.update(est, y)
             x_meas = est.x
         # integral action with conditional integration (frozen while the last input is saturated)
-        saturated = (u_prev <= prob.u_min + 1e-9 * span) | (u_prev >= prob.u_max - 1e-9 * span)
+        saturated = jnp.any((u_prev <= prob.u_min + 1e-9 * span) | (u_prev >= prob.u_max - 1e-9 * span))
         z = z + jnp.where((k > 0) & ~saturated, Ts * (yt - y), 0.0)
         shift = integral_gain * z
-        sol = ctrl.solve_core(x_meas, ur, yr + shift, None, warm)
+        sol = ctrl.solve_core(x_meas, ur, yr + shift, None, warm, u_prev)
         u = sol.u[0]
         if fallback == "unconverged":
             u = jnp.where(sol.converged, u, jnp.clip(ur[0], prob.u_min, prob.u_max))
@@ -219,7 +230,7 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
     # rematerialise each sample in reverse mode (tuning): keeps gradient memory O(steps * state)
     # instead of storing every solver intermediate of every sample; no effect on the forward pass
     body = jax.checkpoint(body)
-    z0 = jnp.zeros((), jnp.float64)
+    z0 = jnp.zeros(y_tail, jnp.float64)
     est0 = None if estimator is None else estimator.init()
     carry0 = (x0, warm0, z0, jnp.clip(u_ref[0], prob.u_min, prob.u_max).astype(jnp.float64), est0)
     _, (xs, us, ys, info, shifts, seen) = lax.scan(body, carry0, (jnp.arange(steps), noise, U_ref, Y_ref, y_target))

@@ -180,7 +180,7 @@ def tune(ctrl, key, *, n_train: int = 8, n_test: int = 32, steps: int = 144, ite
     bar = tqdm(range(iterations), desc="tune", disable=not progress)
     for it in bar:
         val, g = vg_tr(params)
-        gn = float(optax.global_norm(g))
+        gn = float(optax.tree.norm(g))
         finite = bool(np.isfinite(float(val)) and np.isfinite(gn))
         if train_before is None:
             train_before = float(val)

@@ -14,9 +14,9 @@ if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
-import pytest  # noqa: E402
+import pytest
 
-import lrmpc_jax as lj  # noqa: E402  (enables x64 too)
+import lrmpc_jax as lj
 
 
 @pytest.fixture(scope="session")

@@ -42,7 +42,7 @@ def rk4_numpy(f, x, dt, n):
 
 
 def droop_numpy(x, D, w, th):
-    """The Droop right-hand side written again in numpy from SPEC section 1."""
+    """The Droop right-hand side written again in numpy from the paper's (68)-(73)."""
     X, Q, S = x
     S_in, I = w
     rho_m, K_s, mu_bar, K_Q, K_sI, K_iI = th
@@ -86,7 +86,7 @@ def enumerate_box_qp_eq(P, q, lo, hi, R, s):
 
 
 def droop_rk4_batch(x, D, w, th, dt, n, t0=0.0, light=None):
-    """Vectorised numpy RK4 of the Droop model (SPEC section 1, written again here).
+    """Vectorised numpy RK4 of the Droop model (the paper's (68)-(73), written again here).
 
     Args:
         x: [..., 3] states (any batch shape); D: input(s) broadcastable to x[..., 0],

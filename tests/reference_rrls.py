@@ -6,13 +6,13 @@ This module shares no code with ``lrmpc_jax``. It solves
     worst_case(z) = max_{||xi||_2 <= gamma} ||A z - b + C xi||_W^2,
 
 directly in the primal variable z (the library instead searches the dual
-multiplier lambda of the bilevel formulation of SPEC section 3).
+multiplier lambda of the paper's bilevel formulation (52)-(66)).
 
 Mathematics used here (all standard; see Sayed, Nascimento & Cipparrone 2002
 and the trust-region literature, e.g. More & Sorensen 1983):
 
 * Inner maximisation. With r = A z - b, M = C^T W C = U diag(s) U^T (s sorted
-  descending, s_1 = lambda_min of the SPEC), g = C^T W r and c = U^T g, the
+  descending, s_1 = lambda_min), g = C^T W r and c = U^T g, the
   maximiser of the convex quadratic ||r + C xi||_W^2 over the ball lies on the
   sphere ||xi|| = gamma and satisfies (lam I - M) xi = g with lam >= s_1.
   Writing lam = s_1 + delta (delta >= 0, kept as its own number so that tiny
@@ -28,7 +28,7 @@ and the trust-region literature, e.g. More & Sorensen 1983):
   It has a kink (|.|-type, or ||.||-type for a repeated top eigenvalue) across
   the affine set {z : U_top^T C^T W (A z - b) = 0} where the hard case holds:
   there xi* = xi_0 +- tau u_1 is not unique. The robust optimum of the paper's
-  MPC problem sits exactly on that kink (SPEC section 3, note iv). So the
+  MPC problem sits exactly on that kink (the hard case). So the
   brute force combines
     1. multi-start L-BFGS-B on F with the Danskin gradient,
     2. a projected Newton polish with the exact Hessian of F (smooth case),
@@ -424,7 +424,6 @@ def rrls_bruteforce(A, b, C, V, W, gamma, lo, hi, n_starts=3, seed=0,
       lbfgs_value.
     """
     pb = RobustLS(A, b, C, V, W, gamma, lo, hi)
-    n = pb.n
     rng = np.random.default_rng(seed)
     starts = [pb.nominal(), 0.5 * (pb.lo + pb.hi)]
     corners = list(itertools.product(*zip(pb.lo, pb.hi)))
@@ -576,7 +575,7 @@ def _unconstrained_opt(d):
 
 
 def _mpc_like(rng, n, m, b_shift=0.0, raw_gamma=False):
-    """Data shaped like the paper's linearised MPC (SPEC section 3): A = G_u
+    """Data shaped like the paper's linearised MPC: A = G_u
     lower triangular with positive diagonal, C = G_theta nearly rank one
     (sensitivities growing along the horizon) with one dominant column,
     gamma = ||delta theta_max|| dominated by one entry, box from u bounds."""

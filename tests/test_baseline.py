@@ -2,7 +2,7 @@
 
 The baseline shares no code with the JAX package (numpy RK4, finite-difference
 Jacobians, scipy.optimize), so agreement here means a timing comparison of the
-two compares equal work. Agreement targets (issue 6): u within 1e-4, costs
+two compares equal work. Agreement targets: u within 1e-4, costs
 within 1e-6 relative, on the same problems. Independent facts checked too:
 the numpy model and integrator against the JAX ones, the finite-difference G
 against jax.jacfwd (lj.linearize), the baseline's rrls against the
@@ -17,16 +17,16 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import numpy as np
+import pytest
 
-import lrmpc_jax as lj  # noqa: E402
-from lrmpc_jax.cases.droop import scipy_baseline as sb  # noqa: E402
+import lrmpc_jax as lj
+from lrmpc_jax.cases.droop import scipy_baseline as sb
 
 try:  # tests/ as a package or as a plain directory on sys.path
-    from . import reference_rrls as ref  # noqa: E402
+    from . import reference_rrls as ref
 except ImportError:
-    import reference_rrls as ref  # noqa: E402
+    import reference_rrls as ref
 
 U_ATOL = 1e-4
 VALUE_RTOL = 1e-6

@@ -4,17 +4,17 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import scipy.optimize  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
 
-import lrmpc_jax as lj  # noqa: E402
+import lrmpc_jax as lj
 
 try:
-    from . import helpers  # noqa: E402
+    from . import helpers
 except ImportError:
-    import helpers  # noqa: E402
+    import helpers
 
 
 def _thetas(prob):
@@ -45,7 +45,7 @@ def test_rhs_vanishes_for_other_exogenous_inputs(prob, w):
 
 
 def test_paper_operating_point(prob):
-    """SPEC section 4: X_e = 25 at I_opt gives Q_e ~ 3.998, S_e ~ 0.046, D_e ~ 0.7105."""
+    """The paper's equilibrium (77)-(81): X_e = 25 at I_opt gives Q_e ~ 3.998, S_e ~ 0.046, D_e ~ 0.7105."""
     x_e, D_e = lj.equilibrium(prob, 25.0)
     X, Q, S = (float(v) for v in x_e)
     assert X == 25.0
@@ -70,7 +70,7 @@ def test_matches_fsolve_and_rejects_the_other_root(prob, X_e):
     coeffs = [a * X_e, -((S_in + K_s) * a + (rho_m + a * K_Q) * X_e), (rho_m + a * K_Q) * S_in + a * K_Q * K_s]
     roots = np.sort(np.roots(coeffs).real)
     physical = [(K_Q < Q) and (S_in - Q * X_e > 0) for Q in roots]
-    assert sum(physical) == 1  # one root only (SPEC section 4)
+    assert sum(physical) == 1  # one root only
     Q_phys = roots[physical.index(True)]
     Q_other = roots[physical.index(False)]
     x_e, D_e = lj.equilibrium(prob, X_e)

@@ -9,11 +9,11 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
 
-import lrmpc_jax as lj  # noqa: E402
+import lrmpc_jax as lj
 
 NAN, INF = float("nan"), float("inf")
 X_OK = np.array([24.95, 4.0, 0.05])

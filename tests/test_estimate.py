@@ -1,4 +1,4 @@
-"""lj.EKF, the soft sensor (SPEC section 7).
+"""lj.EKF, the soft sensor (beyond the paper).
 
 - On a linear model the EKF is the Kalman filter: compared step by step with an independent numpy
   Kalman filter whose transition matrix is the closed-form RK4 amplification polynomial;

@@ -12,18 +12,18 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import scipy.integrate  # noqa: E402
-import scipy.linalg  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.linalg
 
-import lrmpc_jax as lj  # noqa: E402
+import lrmpc_jax as lj
 
 try:
-    from . import helpers  # noqa: E402
+    from . import helpers
 except ImportError:
-    import helpers  # noqa: E402
+    import helpers
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_one_sample_time_varying_light_matches_solve_ivp(prob):
     for t0 in (0.1, 0.25, 0.4):  # rising, peak and falling light
         got = np.asarray(lj.step_sample(prob.model.rhs, jnp.asarray(x), 0.8, prob.w, theta, prob.Td,
                                         prob.n_sub, t0=t0, light=lj.day_night_light))
-        light = lambda t: 280.0 * max(0.0, np.sin(2 * np.pi * t)) ** 2 + np.sqrt(150.0 * 2000.0)  # noqa: E731
+        light = lambda t: 280.0 * max(0.0, np.sin(2 * np.pi * t)) ** 2 + np.sqrt(150.0 * 2000.0)
         ref = _scipy_sample(x, 0.8, np.asarray(prob.w), np.asarray(theta), prob.Ts, light=light, t0=t0)
         assert np.max(np.abs(got - ref) / np.abs(ref)) <= 1e-8
         # and it differs from the constant-light sample (the light is really used)

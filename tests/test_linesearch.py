@@ -8,12 +8,12 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import scipy.optimize  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
 
-import lrmpc_jax as lj  # noqa: E402
+import lrmpc_jax as lj
 
 INV_PHI = (np.sqrt(5.0) - 1.0) / 2.0
 
@@ -129,7 +129,7 @@ def test_vmap_over_function_parameters_through_closure():
 
 def test_nan_values_are_never_selected():
     """A function that is NaN near one end: the search still returns a finite best point."""
-    f = lambda x: jnp.where(x < 0.05, jnp.nan, (x - 0.6) ** 2)  # noqa: E731
+    f = lambda x: jnp.where(x < 0.05, jnp.nan, (x - 0.6) ** 2)
     res = lj.golden_section(f, 0.0, 1.0, iterations=50)
     assert np.isfinite(float(res.f))
     assert abs(float(res.x) - 0.6) <= 1e-6

@@ -1,4 +1,4 @@
-"""Tests of the LRMPC controller (issue 3, "What must be shown"; SPEC sections 3 and 5).
+"""Tests of the LRMPC controller (the paper's section 5 method and its simulation study).
 
 tests/test_rrls.py already checks ``lj.rrls`` against a brute force; this file
 checks the rest, on the paper's own linearised problems (Droop model, Np = 5):
@@ -23,18 +23,18 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
 
-import lrmpc_jax as lj  # noqa: E402
+import lrmpc_jax as lj
 
 try:  # tests/ as a package or as a plain directory on sys.path
-    from . import helpers  # noqa: E402
-    from . import reference_rrls as ref  # noqa: E402
+    from . import helpers
+    from . import reference_rrls as ref
 except ImportError:
-    import helpers  # noqa: E402
-    import reference_rrls as ref  # noqa: E402
+    import helpers
+    import reference_rrls as ref
 
 STEPS = 144  # one day
 KKT_TOL = 1e-9
@@ -76,7 +76,7 @@ def _run(c, prob, u_ref, y_ref, theta, noise, key=0, x0=None):
 
 @pytest.fixture(scope="module")
 def scen1(prob, ctrl, nmpc, refs1):
-    """Scenario 1 (SPEC 5.1): case-1 references, theta_real plant, noise 0.1, key 0."""
+    """Scenario 1 of the paper: case-1 references, theta_real plant, noise 0.1, key 0."""
     th = lj.theta_real(prob)
     return (_run(ctrl, prob, refs1.u_ref, refs1.y_ref, th, 0.1),
             _run(nmpc, prob, refs1.u_ref, refs1.y_ref, th, 0.1))
@@ -308,7 +308,7 @@ def test_literal_pinv_is_nominal_not_robust(data, rrls_sols, k):
     # the robust z satisfies the hard-case equality u_1'C'W(Az - b) = 0, the literal one does not
     sigma, U = _eig(d)
     q1 = d["W"] @ d["C"] @ U[:, -1]
-    r = lambda z: abs(q1 @ (d["A"] @ z - d["b"]))  # noqa: E731
+    r = lambda z: abs(q1 @ (d["A"] @ z - d["b"]))
     assert r(z_rob) <= 1e-9 * np.linalg.norm(q1) * (1 + np.linalg.norm(d["b"]))
     assert r(z_lit) > 1e-3
 
@@ -393,7 +393,7 @@ def test_nominal_plant_tracks_like_nmpc(prob, ctrl, nmpc, refs1):
 
 
 def test_scenario1_lrmpc_beats_nmpc(scen1):
-    """SPEC 5.1 (theta_real plant, noise 0.1, key 0): LRMPC's mean |X - X_ref| well below NMPC's.
+    """The paper's scenario 1 (theta_real plant, noise 0.1, key 0): LRMPC's mean |X - X_ref| well below NMPC's.
 
     Measured: LRMPC 0.515, NMPC 0.988."""
     eL, eN = _mean_abs(scen1[0]), _mean_abs(scen1[1])

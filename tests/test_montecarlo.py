@@ -1,14 +1,13 @@
 """lj.monte_carlo: equals a loop of lj.simulate on the same draws; paired draws; sharding."""
 
+import importlib
 import json
 import os
 import subprocess
 import sys
-import importlib
 import textwrap
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -3,7 +3,7 @@
     min_{0 <= u <= 1.6}  ||u - u_ref||_V^2 + ||Y(x, u, theta_nom) - y_ref||_W^2
 
 The reference cost is tests/helpers.nmpc_cost_batch (numpy RK4 of the Droop
-model written again from the SPEC, vectorised over a batch of input sequences);
+model written again from the paper's equations, vectorised over a batch of input sequences);
 its gradient is a fourth-order central difference evaluated in the same batch.
 24 random states/references: 8 with the optimum inside the box, 16 with
 references far enough above/below the state that the bounds are active on part
@@ -16,18 +16,18 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import scipy.optimize  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
 
-import lrmpc_jax as lj  # noqa: E402
-from lrmpc_jax import RESULTS  # noqa: E402
+import lrmpc_jax as lj
+from lrmpc_jax import RESULTS
 
 try:
-    from . import helpers  # noqa: E402
+    from . import helpers
 except ImportError:
-    import helpers  # noqa: E402
+    import helpers
 
 N_CASES = 24
 U_ATOL = 1e-5
@@ -75,7 +75,7 @@ def _numpy_cost_and_grad(prob, x, u_ref, y_ref):
     return fg, cost
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def scipy_reference(k):
     """Best of three SLSQP runs (from clip(u_ref), the box centre and a random point)."""
     prob = lj.paper_problem()

@@ -17,18 +17,18 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import jaxopt  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax.numpy as jnp
+import jaxopt
+import numpy as np
+import pytest
 
-import lrmpc_jax as lj  # noqa: E402
-from lrmpc_jax import RESULTS  # noqa: E402
+import lrmpc_jax as lj
+from lrmpc_jax import RESULTS
 
 try:
-    from . import helpers  # noqa: E402
+    from . import helpers
 except ImportError:
-    import helpers  # noqa: E402
+    import helpers
 
 N_SEEDS = 8
 KINDS = ["box", "shifted", "inf", "pinned"]
@@ -203,7 +203,7 @@ def test_gradient_wrt_q_matches_finite_differences():
     rng = np.random.default_rng(11)
     n = 5
     P, q, lo, hi, z_star, free = _strictly_complementary_instance(rng, n)
-    f = lambda qq: lj.solve_box_qp(P, qq, lo, hi).z  # noqa: E731
+    f = lambda qq: lj.solve_box_qp(P, qq, lo, hi).z
     J = np.asarray(jax.jacobian(f)(jnp.asarray(q)))
     h = 1e-6
     J_fd = np.stack([(np.asarray(f(q + h * e)) - np.asarray(f(q - h * e))) / (2 * h) for e in np.eye(n)], axis=1)

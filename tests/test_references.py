@@ -12,17 +12,17 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import scipy.optimize  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
 
-import lrmpc_jax as lj  # noqa: E402
+import lrmpc_jax as lj
 
 try:
-    from . import helpers  # noqa: E402
+    from . import helpers
 except ImportError:
-    import helpers  # noqa: E402
+    import helpers
 
 
 @pytest.fixture(scope="module")

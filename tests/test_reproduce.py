@@ -66,7 +66,7 @@ def test_tables_match_the_summary(run):
         assert int(rows[name]["solves"]) == s["total_solves"] == s["n_runs"] * 144
     with open(out / "offset_free_integral_action.csv") as fh:
         rows = {r["controller"]: r for r in csv.DictReader(fh)}
-    for name, s in summary["beyond_paper_integral_action"].items():
+    for name in summary["beyond_paper_integral_action"]:
         assert float(rows[name]["scenario 1 mean |e|"]) == pytest.approx(summary["scenario1"][name]["mean_abs_error"])
 
 

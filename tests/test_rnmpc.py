@@ -16,21 +16,21 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from scipy.optimize import minimize  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize
 
-import lrmpc_jax as lj  # noqa: E402
-from lrmpc_jax import _results as RES  # noqa: E402
-from lrmpc_jax.controllers import base  # noqa: E402
+import lrmpc_jax as lj
+from lrmpc_jax import _results as RES
+from lrmpc_jax.controllers import base
 from lrmpc_jax.controllers.rnmpc import RNMPC, scenario_set
-from lrmpc_jax.solvers.minimax_qp import minimax_qp  # noqa: E402
+from lrmpc_jax.solvers.minimax_qp import minimax_qp
 
 try:  # tests/ as a package or as a plain directory on sys.path
-    from .helpers import droop_horizon_costs, droop_numpy, rk4_numpy  # noqa: E402
+    from .helpers import droop_horizon_costs, droop_numpy, rk4_numpy
 except ImportError:
-    from helpers import droop_horizon_costs, droop_numpy, rk4_numpy  # noqa: E402
+    from helpers import droop_horizon_costs, droop_numpy, rk4_numpy
 
 VALUE_RTOL = 1e-6
 U_ATOL = 1e-4
@@ -109,7 +109,7 @@ def scipy_minimax(x, u_ref, y_ref, thetas, starts):
     return best
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def reference(k, name):
     x, u_ref, y_ref = CASES[k]
     rng = np.random.default_rng([k, 7])

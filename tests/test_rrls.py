@@ -15,15 +15,15 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import numpy as np
+import pytest
 
-import lrmpc_jax as lj  # noqa: E402
+import lrmpc_jax as lj
 
 try:  # tests/ as a package or as a plain directory on sys.path
-    from . import reference_rrls as ref  # noqa: E402
+    from . import reference_rrls as ref
 except ImportError:
-    import reference_rrls as ref  # noqa: E402
+    import reference_rrls as ref
 
 VALUE_RTOL = 1e-7
 Z_ATOL = 1e-5
@@ -49,7 +49,7 @@ CASES.sort(key=lambda c: SHAPES.index(c[1]))
 IDS = [f"{kind}-{n}x{p}x{m}-{seed}" for kind, (n, p, m), seed in CASES]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def reference(case):
     """(instance, z_ref, value_ref, info) for one case, computed once."""
     kind, (n, p, m), seed = case
@@ -58,7 +58,7 @@ def reference(case):
     return inst, z, value, info
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _jitted():
     return jax.jit(lj.rrls)
 
@@ -68,7 +68,7 @@ def _args(inst):
             inst["lo"], inst["hi"])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def solve(case):
     """lj.rrls on one case, as NumPy (z, lam, value), computed once."""
     inst = reference(case)[0]
@@ -92,7 +92,7 @@ def test_value_and_z_match_reference(case):
     np.testing.assert_allclose(z, z_ref, rtol=0, atol=Z_ATOL)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _jitted_search(search):
     return jax.jit(functools.partial(lj.rrls, search=search, full_output=True))
 

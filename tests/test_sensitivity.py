@@ -12,16 +12,16 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
 
-import lrmpc_jax as lj  # noqa: E402
+import lrmpc_jax as lj
 
 try:
-    from . import helpers  # noqa: E402
+    from . import helpers
 except ImportError:
-    import helpers  # noqa: E402
+    import helpers
 
 FD_RTOL = 1e-6
 
@@ -66,7 +66,7 @@ def test_G_theta_matches_central_differences(prob, predict_jit, linearized, i):
     w = prob.w if w is None else jnp.asarray(w)
     th0 = np.asarray(prob.theta_nom)
     G_fd = np.zeros((prob.Np, th0.size))
-    Y = lambda th: np.asarray(predict_jit(jnp.asarray(x), jnp.asarray(u), jnp.asarray(th), w))  # noqa: E731
+    Y = lambda th: np.asarray(predict_jit(jnp.asarray(x), jnp.asarray(u), jnp.asarray(th), w))
     for j in range(th0.size):
         h = 1e-3 * abs(th0[j])  # step relative to the parameter's own scale (0.1 .. 2000)
         e = np.zeros_like(th0)
@@ -83,7 +83,7 @@ def test_G_u_matches_central_differences_and_is_lower_triangular(prob, predict_j
     w = prob.w if w is None else jnp.asarray(w)
     G_u = np.asarray(G_u)
     G_fd = np.zeros((prob.Np, prob.Np))
-    Y = lambda uu: np.asarray(predict_jit(jnp.asarray(x), jnp.asarray(uu), prob.theta_nom, w))  # noqa: E731
+    Y = lambda uu: np.asarray(predict_jit(jnp.asarray(x), jnp.asarray(uu), prob.theta_nom, w))
     h = 1e-3
     for j in range(prob.Np):
         e = np.zeros(prob.Np)

@@ -3,7 +3,7 @@
 - nominal plant, no noise: X tracks X_ref = 25 to < 1e-3 after the first hour
   with the case-2 references of a time-varying target (D_ref consistent with the
   model from x0); with the constant pair (25, D_e) it does not (documented);
-- theta_real: the NMPC's offset of SPEC 5.1;
+- theta_real: the NMPC's offset of the paper's scenario 1;
 - vmap over keys and over plant parameters equals separate calls;
 - a Python loop of ctrl.solve + plant steps reproduces simulate to 1e-10, and
   the plant states equal an independent numpy RK4 replay of the applied inputs
@@ -18,19 +18,20 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import importlib
 
-import lrmpc_jax as lj  # noqa: E402
-import importlib  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lrmpc_jax as lj
 
 lj_simulate = importlib.import_module("lrmpc_jax.simulate")  # the module (lj.simulate is the function)
 
 try:
-    from . import helpers  # noqa: E402
+    from . import helpers
 except ImportError:
-    import helpers  # noqa: E402
+    import helpers
 
 DAY = 144
 SHORT = 24
@@ -93,7 +94,7 @@ def test_case1_nominal_tracks_exactly(prob, ctrl, refs1):
 
 
 def test_theta_real_shows_nmpc_offset(prob, ctrl, refs1):
-    """SPEC 5.1: on the worst-case plant the nominal NMPC tracks with an offset (X above X_ref:
+    """The paper's scenario 1: on the worst-case plant the nominal NMPC tracks with an offset (X above X_ref:
     the real plant grows faster than the model)."""
     th = lj.theta_real(prob)
     traj = lj.simulate(ctrl, prob.x0, refs1.u_ref, refs1.y_ref, steps=DAY, theta_plant=th, noise_std=0.0)
@@ -137,7 +138,7 @@ def test_plant_replay_with_numpy_rk4(prob, short_run):
     """The plant states are the RK4 of the Droop model with theta_plant and the light I(t)
     at the stage times, driven by the applied inputs (independent numpy replay)."""
     traj, th = short_run
-    light = lambda t: 280.0 * max(0.0, np.sin(2 * np.pi * t)) ** 2 + np.sqrt(150.0 * 2000.0)  # noqa: E731
+    light = lambda t: 280.0 * max(0.0, np.sin(2 * np.pi * t)) ** 2 + np.sqrt(150.0 * 2000.0)
     x = np.asarray(prob.x0)
     for k in range(SHORT):
         x = helpers.droop_rk4_batch(x, float(traj.u[k]), np.asarray(prob.w), np.asarray(th), prob.Td, prob.n_sub,
@@ -209,12 +210,12 @@ def test_vmap_over_plant_parameters(prob, vmapped):
     assert X_end[1] > X_end[0] > X_end[2]
 
 
-# ---------------------------------------------------------------- offset-free integral action (SPEC section 7)
+# ---------------------------------------------------------------- offset-free integral action (the paper's section 7 proposal)
 
 
 def test_integral_action_removes_the_offset(prob, ctrl):
     """theta_real plant, constant reference (X, D) = (25, 0.71), no noise: the NMPC's steady
-    offset (~0.8, SPEC 5.1) is removed by the integral action, and K_I = 0 is the default loop
+    offset (~0.8, the paper's scenario 1) is removed by the integral action, and K_I = 0 is the default loop
     exactly. Same shapes as the other 144-step runs: no new compilation."""
     th = lj.theta_real(prob)
     base = lj.simulate(ctrl, prob.x0, 0.71, 25.0, steps=DAY, theta_plant=th, noise_std=0.0)

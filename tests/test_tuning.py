@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import lrmpc_jax as lj
-from lrmpc_jax.solvers.qp import solve_box_qp
 from lrmpc_jax.montecarlo import draw_parameters, noise_keys
+from lrmpc_jax.solvers.qp import solve_box_qp
 from lrmpc_jax.tuning import make_objective, params_from_weights, weights_from_params
 
 STEPS, RUNS = 24, 8

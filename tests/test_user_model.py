@@ -4,7 +4,6 @@ dx/dt = -a x + b u + c w,  y = x;  theta = [a, b], w = [c].  Its exact one-sampl
 is affine, so the NMPC optimum is a box QP we can solve independently.
 """
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="one NMPC closed loop on the paper's problem, with its plot")
     d.add_argument("--out", default="results", help="output folder (default ./results)")
     d.set_defaults(func=_cmd_demo)
-    r = sub.add_parser("reproduce", help="the paper's study (SPEC section 5): figures 1-7, tables III-IV, summary.json")
+    r = sub.add_parser("reproduce", help="the paper's simulation study: figures 1-7, tables III-IV, summary.json")
     r.add_argument("--out", default="results", help="output folder (default ./results)")
     r.add_argument("--runs", type=int, default=100, help="Monte-Carlo runs (default 100)")
     r.add_argument("--quick", action="store_true", help="10 runs, fewer timing samples: well under a minute")

@@ -1,4 +1,4 @@
-"""The paper's study end to end (SPEC section 5): figures, tables and a JSON summary.
+"""The paper's simulation study end to end: figures, tables and a JSON summary.
 
 ``lrmpc reproduce`` calls :func:`reproduce`. Every number written comes from a
 run made here; the paper's values are printed beside them for comparison only.
@@ -51,7 +51,7 @@ def _time_solves(ctrl, xs, U, Yr):
 
 
 def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: int = 0, progress: bool = True) -> dict:
-    """Run scenarios 1-4 of SPEC section 5 and write figures/tables/summary to ``out``."""
+    """Run the paper's scenarios 1-4 and write figures/tables/summary to ``out``."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -19,7 +19,8 @@ deriving from :class:`Controller`, and provides:
 The solution pytree of every controller starts with the same six fields, in
 this order and with the same meaning:
 
-* ``u`` [Np]: the input sequence, always finite and inside [u_min, u_max];
+* ``u`` ([Np], or [Np, nu] for several inputs): the input sequence, always
+  finite and inside [u_min, u_max];
 * ``value``: the cost the controller minimised at ``u`` (NMPC: the nominal
   tracking cost; RNMPC: the worst-case scenario cost; LRMPC: the robust min-max
   value of the linearised problem);
@@ -116,9 +117,11 @@ class Controller(abc.ABC):
     differentiable: ClassVar[bool] = False
 
     @abc.abstractmethod
-    def solve_core(self, x, u_ref, y_ref, w=None, warm=None):
-        """The jittable solve: ``x`` [nx], ``u_ref`` [Np], ``y_ref`` [Np], ``w`` [nw] or None,
-        ``warm`` as in the module docstring. Returns the controller's solution pytree."""
+    def solve_core(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
+        """The jittable solve: ``x`` [nx], ``u_ref`` in ``prob.u_shape``, ``y_ref`` in
+        ``prob.y_shape``, ``w`` [nw] or None, ``warm`` as in the module docstring,
+        ``u_prev`` the input applied at the previous sample (used by the input-rate
+        penalty ``prob.R``; default ``u_ref[0]``). Returns the solution pytree."""
 
     @abc.abstractmethod
     def init_warm(self, u_ref):
@@ -126,15 +129,18 @@ class Controller(abc.ABC):
         its ``u`` is :func:`warm_from_reference` ``(u_ref)``, every other field a
         documented neutral value."""
 
-    def solve(self, x, u_ref, y_ref, w=None, warm=None):
+    def solve(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
         """Solve the MPC problem at state ``x`` (checked, jitted).
 
         Args:
             x: [nx] current (measured) state.
-            u_ref: [Np] input reference over the horizon.
-            y_ref: [Np] output reference for y_{k+1..k+Np}.
+            u_ref: input reference over the horizon, [Np] for one input, else [Np, nu].
+            y_ref: output reference for y_{k+1..k+Np}, [Np] for one output, else [Np, ny].
             w: [nw] exogenous inputs of the model (default ``prob.w``).
-            warm: ``None``, an [Np] initial guess, or the previous solution (shifted).
+            warm: ``None``, an initial guess shaped like ``u_ref``, or the previous
+                solution (shifted).
+            u_prev: the input applied at the previous sample (scalar or [nu]), for the
+                input-rate penalty ``prob.R`` (default ``u_ref[0]``).
 
         Returns:
             the controller's solution pytree (``u`` [Np], ``converged``, ...).
@@ -145,8 +151,10 @@ class Controller(abc.ABC):
         prob = self.prob
         check_mpc_inputs(prob, x, u_ref, y_ref, w)
         if warm is not None and not hasattr(warm, "u") and _checks.is_concrete(warm):
-            _checks.check_array("warm", warm, (prob.Np,))
-        return _jit_solve(self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm)
+            _checks.check_array("warm", warm, prob.u_shape)
+        if u_prev is not None and _checks.is_concrete(u_prev):
+            _checks.check_array("u_prev", u_prev, () if prob.model.nu == 1 else (prob.model.nu,))
+        return _jit_solve(self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm, _f64(u_prev))
 
     def _common(self, u, value, converged, status, fallback, iterations):
         """The six common fields as a dict (type-normalised)."""
@@ -171,8 +179,8 @@ def _f64(a):
 
 
 @jax.jit
-def _jit_solve(ctrl, x, u_ref, y_ref, w, warm):
-    return ctrl.solve_core(x, u_ref, y_ref, w, warm)
+def _jit_solve(ctrl, x, u_ref, y_ref, w, warm, u_prev):
+    return ctrl.solve_core(x, u_ref, y_ref, w, warm, u_prev)
 
 
 def fallback(ok, u, u_ref, u_min, u_max):

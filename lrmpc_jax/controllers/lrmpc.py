@@ -26,9 +26,10 @@ import jax
 import jax.numpy as jnp
 
 from .. import _results as RES
+from ..horizon import rate_matrices, rate_residual
 from ..problem import Problem
-from ..solvers.rrls import SEARCHES, rrls_core
 from ..sensitivity import linearize_core
+from ..solvers.rrls import SEARCHES, rrls_core
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
 
@@ -134,17 +135,31 @@ class LRMPC(Controller):
             gamma = jnp.asarray(1.0 if self.gamma is None else self.gamma)
         return C, gamma
 
-    def solve_core(self, x, u_ref, y_ref, w=None, warm=None):
+    def solve_core(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
         prob = self.prob
         G_nom, G_theta, G_u = linearize_core(prob, x, u_ref, w)
         C, gamma = self.robust_data(G_theta)
-        lo = prob.u_min - u_ref
-        hi = prob.u_max - u_ref
-        z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max) - u_ref if self.warm_qp else None
-        r = rrls_core(G_u, y_ref - G_nom, C, prob.V, prob.W, gamma, lo, hi, z0,
+        z_ref = u_ref.reshape(-1)
+        lo = prob.u_lo - z_ref
+        hi = prob.u_hi - z_ref
+        b = (y_ref - G_nom).reshape(-1)
+        W = prob.W
+        if prob.R is not None:
+            # the input-rate penalty is an extra, uncertainty-free residual block:
+            # ||D (z_ref + z) - c||_R^2 = ||D z - (c - D z_ref)||_R^2
+            D, Rb = rate_matrices(prob)
+            u_prev = z_ref[:prob.model.nu] if u_prev is None else jnp.reshape(u_prev, (prob.model.nu,))
+            b_rate = -rate_residual(prob, z_ref, u_prev)
+            G_u = jnp.concatenate([G_u, D])
+            b = jnp.concatenate([b, b_rate])
+            C = jnp.concatenate([C, jnp.zeros((D.shape[0], C.shape[1]), C.dtype)])
+            W = jnp.block([[W, jnp.zeros((W.shape[0], Rb.shape[1]))], [jnp.zeros((Rb.shape[0], W.shape[1])), Rb]])
+        z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1) - z_ref if self.warm_qp else None
+        r = rrls_core(G_u, b, C, prob.V, W, gamma, lo, hi, z0,
                       iterations=self.n_iterations, search=self.search, tol=self.tol)
         ok = jnp.all(jnp.isfinite(r.z)) & jnp.isfinite(r.value)
-        u = fallback(ok, jnp.clip(u_ref + r.z, prob.u_min, prob.u_max), u_ref, prob.u_min, prob.u_max)
+        u = jnp.clip((z_ref + r.z).reshape(prob.u_shape), prob.u_min, prob.u_max)
+        u = fallback(ok, u, u_ref, prob.u_min, prob.u_max)
         status = RES.select((~ok, RES.NONFINITE), default=r.status)
         return LRMPCSolution(**self._common(u, r.value, r.converged & ok, status, ~ok, r.evaluations),
                              lam=r.lam, lam_min=r.lam_min, hard_case=r.hard_case, final_qp_iterations=r.qp_iterations)

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import _results as RES
+from ..horizon import input_cost
 from ..integrate import predict
 from ..problem import Problem
 from ..sensitivity import chain_sensitivities, jacobians_along, substep_states
@@ -53,11 +54,21 @@ class NMPCSolution(NamedTuple):
     projected_gradient: jax.Array
 
 
-def tracking_cost(prob, x, u, u_ref, y_ref, w, theta=None):
-    """Pi(x, u, theta) = ||u - u_ref||_V^2 + ||Y - y_ref||_W^2 (paper (10))."""
-    e = u - u_ref
-    r = predict(prob, x, u, theta, w) - y_ref
-    return e @ prob.V @ e + r @ prob.W @ r
+def tracking_cost(prob, x, u, u_ref, y_ref, w, theta=None, u_prev=None):
+    """Pi(x, u, theta) = ||u - u_ref||_V^2 + ||Y - y_ref||_W^2 (paper (10)), plus the
+    input-rate penalty when ``prob.R`` is set (u_{k-1} = ``u_prev``). ``u``, ``u_ref``
+    in ``prob.u_shape`` or flat, ``y_ref`` in ``prob.y_shape``."""
+    z, z_ref = u.reshape(-1), u_ref.reshape(-1)
+    r = (predict(prob, x, z.reshape(prob.u_shape), theta, w) - y_ref).reshape(-1)
+    if prob.R is None:
+        e = z - z_ref
+        return e @ prob.V @ e + r @ prob.W @ r
+    return input_cost(prob, z, z_ref, _u_prev(prob, u_prev, z_ref))[0] + r @ prob.W @ r
+
+
+def _u_prev(prob, u_prev, z_ref):
+    """The previous input for the rate penalty (default: the first reference input)."""
+    return z_ref[:prob.model.nu] if u_prev is None else jnp.reshape(u_prev, (prob.model.nu,))
 
 
 def gauss_newton_step(model, lo, hi, tol):
@@ -118,56 +129,71 @@ class NMPC(Controller):
         return NMPCSolution(**self._common(warm_from_reference(u_ref), jnp.inf, False, RES.SUCCESSFUL, False, 0),
                             qp_iterations=zero, projected_gradient=jnp.asarray(jnp.inf))
 
-    def solve_core(self, x, u_ref, y_ref, w=None, warm=None):
-        return self.solve_at(x, u_ref, y_ref, w, warm, self.prob.theta_nom)
+    def solve_core(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
+        return self.solve_at(x, u_ref, y_ref, w, warm, self.prob.theta_nom, u_prev=u_prev)
 
-    def solve_at(self, x, u_ref, y_ref, w, warm, theta):
+    def solve_at(self, x, u_ref, y_ref, w, warm, theta, u_prev=None):
         """``solve_core`` with the model's parameters ``theta`` instead of theta_nom
         (an NMPC that knows the plant: the reference the robust controllers are
         compared with)."""
-        params = (self.prob, x, u_ref, y_ref, w, theta)
+        prob = self.prob
+        z_ref = u_ref.reshape(-1)
+        u_prev = _u_prev(prob, u_prev, z_ref) if prob.R is not None else None
+        params = (prob, x, u_ref, y_ref, w, theta, u_prev)
         # The Gauss-Newton loop runs on stop-gradient copies; gradients of u with
         # respect to (V, W, x, references, theta) come from the implicit function
         # theorem at the solution (lrmpc_jax.solvers.implicit), so the closed loop is
         # differentiable end to end.
         sol = self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
-        lo = jnp.full(self.prob.Np, self.prob.u_min)
-        hi = jnp.full(self.prob.Np, self.prob.u_max)
-        u = implicit_box_argmin(_implicit_cost, jax.lax.stop_gradient(sol.u), params, lo, hi)
-        return sol._replace(u=jnp.where(sol.fallback, sol.u, u))
+        n = prob.Np * prob.model.nu
+        lo = jnp.broadcast_to(prob.u_lo, (n,))
+        hi = jnp.broadcast_to(prob.u_hi, (n,))
+        z = implicit_box_argmin(_implicit_cost, jax.lax.stop_gradient(sol.u.reshape(-1)), params, lo, hi)
+        return sol._replace(u=jnp.where(sol.fallback, sol.u, z.reshape(prob.u_shape)))
 
-    def _solve_nograd(self, prob, x, u_ref, y_ref, w, theta, *, warm):
+    def _solve_nograd(self, prob, x, u_ref, y_ref, w, theta, u_prev, *, warm):
         V, W = prob.V, prob.W
         w = prob.w if w is None else w
+        lo, hi = prob.u_lo, prob.u_hi
+        z_ref, r_ref = u_ref.reshape(-1), y_ref.reshape(-1)
+        n = z_ref.shape[0]
 
-        def evaluate(u):
-            xs, xsub = substep_states(prob.model, x, u, w, theta, prob.Td, prob.n_sub)
-            r = jax.vmap(prob.model.output)(xs) - y_ref
-            e = u - u_ref
-            return e @ V @ e + r @ W @ r, (xs, xsub)
+        def evaluate(z):
+            xs, xsub = substep_states(prob.model, x, z.reshape(prob.u_shape), w, theta, prob.Td, prob.n_sub)
+            r = jax.vmap(prob.model.output)(xs).reshape(-1) - r_ref
+            if prob.R is None:
+                e = z - z_ref
+                return e @ V @ e + r @ W @ r, (xs, xsub)
+            return input_cost(prob, z, z_ref, u_prev)[0] + r @ W @ r, (xs, xsub)
 
-        def model(u, aux):
+        def model(z, aux):
             xs, xsub = aux
-            A, B, T = jacobians_along(prob, xsub, u, w, theta, wrt_theta=False)
+            A, B, T = jacobians_along(prob, xsub, z.reshape(prob.u_shape), w, theta, wrt_theta=False)
             J, _ = chain_sensitivities(prob, xs, A, B, T)
-            e, r = u - u_ref, jax.vmap(prob.model.output)(xs) - y_ref
-            g = 2.0 * (V @ e + J.T @ (W @ r))
-            H = 2.0 * (V + J.T @ W @ J)
-            H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / prob.Np * jnp.eye(prob.Np)
+            r = jax.vmap(prob.model.output)(xs).reshape(-1) - r_ref
+            if prob.R is None:
+                e = z - z_ref
+                g = 2.0 * (V @ e + J.T @ (W @ r))
+                H = 2.0 * (V + J.T @ W @ J)
+            else:
+                _, gi, Hi = input_cost(prob, z, z_ref, u_prev)
+                g = gi + 2.0 * (J.T @ (W @ r))
+                H = Hi + 2.0 * (J.T @ W @ J)
+            H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / n * jnp.eye(n)
             return g, H
 
-        u0 = warm_u(warm, u_ref, prob.u_min, prob.u_max)
-        s = sqp(evaluate, gauss_newton_step(model, prob.u_min, prob.u_max, self.tol), u0, None,
-                prob.u_min, prob.u_max, maxiter=self.maxiter, ls_maxiter=20, accept_unresolved=True)
+        z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1)
+        s = sqp(evaluate, gauss_newton_step(model, lo, hi, self.tol), z0, None,
+                lo, hi, maxiter=self.maxiter, ls_maxiter=20, accept_unresolved=True)
         ok = jnp.all(jnp.isfinite(s.u)) & jnp.isfinite(s.merit)
-        u = fallback(ok, s.u, u_ref, prob.u_min, prob.u_max)
+        u = fallback(ok, s.u.reshape(prob.u_shape), u_ref, prob.u_min, prob.u_max)
         return NMPCSolution(**self._common(u, s.merit, s.success, s.status, ~ok, s.iterations),
                             qp_iterations=s.qp_iterations, projected_gradient=s.kkt)
 
 
-def _implicit_cost(u, params):
-    prob, x, u_ref, y_ref, w, theta = params
-    return tracking_cost(prob, x, u, u_ref, y_ref, w, theta)
+def _implicit_cost(z, params):
+    prob, x, u_ref, y_ref, w, theta, u_prev = params
+    return tracking_cost(prob, x, z, u_ref, y_ref, w, theta, u_prev)
 
 
 jax.tree_util.register_dataclass(NMPC, data_fields=["prob"], meta_fields=["maxiter", "tol"])

@@ -60,10 +60,11 @@ from jax import lax
 
 from .. import _checks
 from .. import _results as RES
+from ..horizon import input_cost
 from ..integrate import predict
 from ..problem import Problem, growth_extremes
 from ..sensitivity import chain_sensitivities, sample_jacobians
-from ..solvers.minimax_qp import MinimaxQPSolution, minimax_qp
+from ..solvers.minimax_qp import minimax_qp
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
@@ -139,11 +140,16 @@ def scenario_set(prob: Problem, scenarios="extremes"):
 # ----------------------------------------------------------------------------- controller
 
 
-def _scenario_costs(prob, x, u, u_ref, y_ref, w, thetas):
-    """[n_s] costs Pi(x, u, theta_i), one vmapped prediction."""
-    e = u - u_ref
-    R = jax.vmap(lambda th: predict(prob, x, u, th, w))(thetas) - y_ref
-    return e @ prob.V @ e + jnp.einsum("si,ij,sj->s", R, prob.W, R)
+def _scenario_costs(prob, x, z, z_ref, y_ref, w, thetas, u_prev=None):
+    """[n_s] costs Pi(x, u, theta_i), one vmapped prediction (z, z_ref flat)."""
+    u = z.reshape(prob.u_shape)
+    R = (jax.vmap(lambda th: predict(prob, x, u, th, w))(thetas) - y_ref).reshape(thetas.shape[0], -1)
+    if prob.R is None:
+        e = z - z_ref
+        ci = e @ prob.V @ e
+    else:
+        ci = input_cost(prob, z, z_ref, u_prev)[0]
+    return ci + jnp.einsum("si,ij,sj->s", R, prob.W, R)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,34 +216,43 @@ class RNMPC(Controller):
                              multipliers=jnp.zeros(n_s), qp_iterations=zero,
                              predicted_decrease=jnp.asarray(jnp.inf))
 
-    def solve_core(self, x, u_ref, y_ref, w=None, warm=None):
+    def solve_core(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
         prob = self.prob
         V, W = prob.V, prob.W
-        Np = prob.Np
-        lo, hi = prob.u_min, prob.u_max
+        lo, hi = prob.u_lo, prob.u_hi
         thetas = jnp.asarray(self.scenarios, jnp.float64)
         n_s = thetas.shape[0]
         K = self._n_lin()
         dtype = thetas.dtype
         tol = self.tol
+        z_ref, r_ref = u_ref.reshape(-1), y_ref.reshape(-1)
+        Np = z_ref.shape[0]  # flat length Np nu
+        if prob.R is not None:
+            u_prev = z_ref[:prob.model.nu] if u_prev is None else jnp.reshape(u_prev, (prob.model.nu,))
 
-        def evaluate(u):
-            c = _scenario_costs(prob, x, u, u_ref, y_ref, w, thetas)
+        def evaluate(z):
+            c = _scenario_costs(prob, x, z, z_ref, y_ref, w, thetas, u_prev)
             return jnp.max(c), c
 
-        def models(u, idx):
+        def models(z, idx):
             def one(th):
-                Y, xs, A, B, T = sample_jacobians(prob, x, u, w, th, wrt_theta=False)
+                Y, xs, A, B, T = sample_jacobians(prob, x, z.reshape(prob.u_shape), w, th, wrt_theta=False)
                 J, _ = chain_sensitivities(prob, xs, A, B, T)
-                return Y, J
+                return Y.reshape(-1), J
 
-            Y, J = jax.vmap(one)(thetas[idx])  # [K, Np], [K, Np, Np]
-            e = u - u_ref
-            R = Y - y_ref
+            Y, J = jax.vmap(one)(thetas[idx])  # [K, Np ny], [K, Np ny, Np nu]
+            R = Y - r_ref
             WR = R @ W  # W symmetric
-            f = e @ V @ e + jnp.sum(WR * R, axis=1)
-            g = 2.0 * (V @ e + jnp.einsum("kij,ki->kj", J, WR))
-            Hs = 2.0 * (V + jnp.einsum("kij,il,klm->kjm", J, W, J))
+            if prob.R is None:
+                e = z - z_ref
+                f = e @ V @ e + jnp.sum(WR * R, axis=1)
+                g = 2.0 * (V @ e + jnp.einsum("kij,ki->kj", J, WR))
+                Hs = 2.0 * (V + jnp.einsum("kij,il,klm->kjm", J, W, J))
+            else:
+                ci, gi, Hi = input_cost(prob, z, z_ref, u_prev)
+                f = ci + jnp.sum(WR * R, axis=1)
+                g = gi + 2.0 * jnp.einsum("kij,ki->kj", J, WR)
+                Hs = Hi + 2.0 * jnp.einsum("kij,il,klm->kjm", J, W, J)
             # rounding level of the costs: the outputs carry ~1e-14 relative error
             # after Np * n_sub RK4 steps, which enters Pi through 2 r'W dY
             fmax = jnp.max(jnp.abs(f))
@@ -268,7 +283,7 @@ class RNMPC(Controller):
             return Step(d, u_full, dec, dec > noise, small | tiny, qp_ok, qp.iterations,
                         jnp.where(jnp.isfinite(dec), dec, jnp.inf), jnp.where(qp_ok, lam_full, lam))
 
-        u0 = warm_u(warm, u_ref, lo, hi)
+        u0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1)
         c0 = evaluate(u0)[1]
         lam_w = getattr(warm, "multipliers", None)
         lam_max = (jnp.arange(n_s) == jnp.argmax(c0)).astype(dtype)
@@ -281,7 +296,7 @@ class RNMPC(Controller):
         s = sqp(evaluate, step, u0, lam0, lo, hi, maxiter=self.maxiter, ls_maxiter=self.ls_maxiter)
 
         ok = jnp.all(jnp.isfinite(s.u)) & jnp.all(jnp.isfinite(s.aux))
-        u = fallback(ok, s.u, u_ref, lo, hi)
+        u = fallback(ok, s.u.reshape(prob.u_shape), u_ref, prob.u_min, prob.u_max)
         status = jnp.where(ok, s.status, RES.NONFINITE)
         F = s.merit
         costs = s.aux

@@ -9,7 +9,8 @@ the same lower/middle/upper state; here the loop is a ``fori_loop``).
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,7 +42,8 @@ class GoldenState(NamedTuple):
     fd: jax.Array
 
 
-def golden_section(f: Callable, lower, upper, *, iterations: int = 40, f_lower=None, f_upper=None, carry=None) -> GoldenResult:
+def golden_section(f: Callable, lower, upper, *, iterations: int = 40, f_lower=None, f_upper=None,
+                   carry=None) -> GoldenResult:
     """Minimise a unimodal ``f`` on ``[lower, upper]`` by golden-section search.
 
     Each iteration shrinks the bracket by 0.618 at one evaluation of ``f``; the

@@ -142,7 +142,9 @@ def solve_box_qp_core(P, q, lo, hi, R=None, s=None, d=None, z0=None, *, maxiter:
 
     sg = lax.stop_gradient
     Ps, qs, Rs, ss, ds, los, his = (sg(a) for a in (P, q, R, s, d, lo, hi))
-    scale = 1.0 + jnp.max(jnp.abs(qs)) + jnp.max(jnp.abs(Ps)) * jnp.maximum(1.0, jnp.max(jnp.abs(jnp.where(jnp.isfinite(los), los, 0.0))) + jnp.max(jnp.abs(jnp.where(jnp.isfinite(his), his, 0.0))))
+    finite_lo = jnp.max(jnp.abs(jnp.where(jnp.isfinite(los), los, 0.0)))
+    finite_hi = jnp.max(jnp.abs(jnp.where(jnp.isfinite(his), his, 0.0)))
+    scale = 1.0 + jnp.max(jnp.abs(qs)) + jnp.max(jnp.abs(Ps)) * jnp.maximum(1.0, finite_lo + finite_hi)
     gtol = tol * scale
 
     def cond(st):
@@ -195,7 +197,8 @@ def solve_box_qp_core(P, q, lo, hi, R=None, s=None, d=None, z0=None, *, maxiter:
 _solve_box_qp_jit = jax.jit(solve_box_qp_core, static_argnames=("maxiter", "tol"))
 
 
-def solve_box_qp(P, q, lo, hi, *, R=None, s=None, d=None, z0=None, maxiter: Optional[int] = None, tol: float = 1e-11) -> QPSolution:
+def solve_box_qp(P, q, lo, hi, *, R=None, s=None, d=None, z0=None, maxiter: Optional[int] = None,
+                 tol: float = 1e-11) -> QPSolution:
     """Solve ``min 1/2 z'Pz + q'z + 1/2 sum_i (R_i z - s_i)^2/d_i  s.t. lo <= z <= hi`` exactly.
 
     Args:
@@ -237,5 +240,5 @@ def solve_box_qp(P, q, lo, hi, *, R=None, s=None, d=None, z0=None, maxiter: Opti
                 raise ValueError("`d` must be > 0 (penalty widths)")
         if z0 is not None:
             _checks.check_array("z0", z0, (n,))
-    f64 = lambda a: None if a is None else jnp.asarray(a, jnp.float64)  # noqa: E731
+    f64 = lambda a: None if a is None else jnp.asarray(a, jnp.float64)
     return _solve_box_qp_jit(f64(P), f64(q), f64(lo), f64(hi), f64(R), f64(s), f64(d), f64(z0), maxiter=maxiter, tol=tol)

@@ -11,10 +11,19 @@
 """
 
 from .light import day_night_light as day_night_light
-from .model import DROOP as DROOP, DROOP_THETA_NAMES as DROOP_THETA_NAMES, DROOP_THETA_NOM as DROOP_THETA_NOM
-from .model import droop_output as droop_output, droop_rhs as droop_rhs
-from .problem import I_OPT_PAPER as I_OPT_PAPER, TD_PAPER as TD_PAPER, TS_PAPER as TS_PAPER
-from .problem import paper_problem as paper_problem, theta_mirror as theta_mirror, theta_real as theta_real
-from .references import CASE1_D_REF as CASE1_D_REF, References as References
-from .references import case1_references as case1_references, case2_references as case2_references
+from .model import DROOP as DROOP
+from .model import DROOP_THETA_NAMES as DROOP_THETA_NAMES
+from .model import DROOP_THETA_NOM as DROOP_THETA_NOM
+from .model import droop_output as droop_output
+from .model import droop_rhs as droop_rhs
+from .problem import I_OPT_PAPER as I_OPT_PAPER
+from .problem import TD_PAPER as TD_PAPER
+from .problem import TS_PAPER as TS_PAPER
+from .problem import paper_problem as paper_problem
+from .problem import theta_mirror as theta_mirror
+from .problem import theta_real as theta_real
+from .references import CASE1_D_REF as CASE1_D_REF
+from .references import References as References
+from .references import case1_references as case1_references
+from .references import case2_references as case2_references
 from .references import equilibrium as equilibrium

@@ -14,7 +14,6 @@ import jax.numpy as jnp
 
 from ...model import Model
 
-
 #: Table I of the paper: [rho_m, K_s, mu_bar, K_Q, K_sI, K_iI].
 DROOP_THETA_NOM = (9.3, 0.105, 2.0, 1.8, 150.0, 2000.0)
 DROOP_THETA_NAMES = ("rho_m", "K_s", "mu_bar", "K_Q", "K_sI", "K_iI")

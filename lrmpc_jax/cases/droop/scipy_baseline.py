@@ -56,7 +56,8 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import time
-from typing import Any, Callable, List, Optional
+from collections.abc import Callable
+from typing import Any, Optional
 
 import numpy as np
 import scipy.optimize as so
@@ -120,7 +121,7 @@ def problem_data(prob) -> ProblemData:
     if name != "droop":
         raise ValueError(f"the scipy baseline implements the Droop model only, got model {name!r}")
     signs = getattr(model, "theta_increases_output", None) or DROOP_SIGNS
-    f = lambda a: np.array(np.asarray(a), dtype=np.float64)  # noqa: E731
+    f = lambda a: np.array(np.asarray(a), dtype=np.float64)
     Ts, Td = float(prob.Ts), float(prob.Td)
     return ProblemData(
         Np=int(prob.Np), Ts=Ts, Td=Td, n_sub=int(round(Ts / Td)),
@@ -131,7 +132,7 @@ def problem_data(prob) -> ProblemData:
 
 
 # =============================================================================
-# Droop model and RK4 in numpy (SPEC section 1, paper (68)-(73))
+# Droop model and RK4 in numpy (paper (68)-(73))
 # =============================================================================
 
 
@@ -228,7 +229,7 @@ def plant_step(d: ProblemData, x, u, theta, t0=0.0, light: Optional[Callable] = 
     Td = d.Td
     for i in range(d.n_sub):
         t = t0 + i * Td
-        wt = lambda s: np.array([w[0], float(light(s))])  # noqa: E731
+        wt = lambda s: np.array([w[0], float(light(s))])
         k1 = droop_rhs(x, u, wt(t), theta)
         k2 = droop_rhs(x + 0.5 * Td * k1, u, wt(t + 0.5 * Td), theta)
         k3 = droop_rhs(x + 0.5 * Td * k2, u, wt(t + 0.5 * Td), theta)
@@ -415,7 +416,7 @@ class ScipyNMPC(_Controller):
         d = self.data
         x, u_ref, y_ref, w = _check_inputs(d, x, u_ref, y_ref, w)
         u0 = _warm_u(warm, u_ref, d.u_min, d.u_max)
-        fun = lambda u: self.cost_and_grad(x, u, u_ref, y_ref, w)  # noqa: E731
+        fun = lambda u: self.cost_and_grad(x, u, u_ref, y_ref, w)
         f0 = fun(u0)
         cache = {u0.tobytes(): f0}
 
@@ -786,7 +787,7 @@ class ScipyTrajectory:
     y_ref: np.ndarray
     u_ref: np.ndarray
     error: np.ndarray
-    info: List[BaselineSolution]
+    info: list[BaselineSolution]
     solve_time: np.ndarray
 
 

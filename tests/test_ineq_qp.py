@@ -1,0 +1,484 @@
+"""The inequality-constrained QP solvers against independent references.
+
+    min 1/2 z'Pz + q'z   s.t.   lo <= z <= hi,   A z <= b
+
+- ineq_qp.solve_qp (dual active set) against a brute-force enumeration of active
+  sets in numpy (every linearly independent subset of rows: its KKT system, kept
+  when primal and dual feasible), on random instances incl. degenerate ones
+  (duplicated / redundant rows, rows active with zero multiplier, lo == hi, rows
+  equal to bounds, infinite bounds and b);
+- scipy SLSQP on larger and MPC-like instances; lj.solve_box_qp on box-only ones;
+- infeasible instances (reported, finite z), jit / vmap, gradients vs central
+  finite differences, status codes, input validation;
+- admm_qp.solve_qp_admm against the exact solver (polished and not), its
+  infeasibility certificate, and jaxopt.BoxOSQP as a third opinion.
+The KKT residual checked here is computed in numpy (np_kkt), not by the library.
+"""
+
+import itertools
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from lrmpc_jax import _results as RESULTS
+from lrmpc_jax.solvers.admm_qp import solve_qp_admm, solve_qp_admm_core
+from lrmpc_jax.solvers.ineq_qp import IneqQPSolution, solve_qp, solve_qp_core
+from lrmpc_jax.solvers.qp import solve_box_qp
+
+N_SMALL, M_SMALL = 4, 6  # one shape for all enumeration tests (one compilation)
+KINDS = ["plain", "duplicate", "pinned", "inf", "weak", "bound_rows"]
+SEEDS_PER_KIND = 7
+
+
+# ----------------------------------------------------------------------------- references
+
+
+def stacked(A, b, lo, hi):
+    n = A.shape[1]
+    return np.vstack([A, np.eye(n), -np.eye(n)]), np.concatenate([b, hi, -lo])
+
+
+def np_kkt(P, q, A, b, lo, hi, z, y, y_lo, y_hi):
+    """Scaled KKT residual (stationarity, primal, complementarity, dual) in numpy."""
+    C, d = stacked(A, b, lo, hi)
+    u = np.concatenate([y, y_hi, y_lo])
+    g = P @ z + q + C.T @ u
+    stat = np.abs(g).max() / (1 + max(np.abs(P @ z).max(), np.abs(q).max(), np.abs(C.T @ u).max()))
+    fin = np.isfinite(d)
+    Cz = C[fin] @ z
+    s = Cz - d[fin]
+    sc = 1 + np.abs(Cz) + np.abs(d[fin])
+    prim = max(0.0, (s / sc).max(initial=0.0))
+    comp = (np.abs(u[fin] * s) / sc).max(initial=0.0) / (1 + np.abs(u).max(initial=0.0))
+    dual = max(0.0, -u.min(initial=0.0))
+    assert np.all(u[~fin] == 0)
+    return max(stat, prim, comp, dual)
+
+
+def enumerate_qp(P, q, A, b, lo, hi, tol=1e-9):
+    """Brute force: the primal- and dual-feasible KKT point over all independent active sets."""
+    C, d = stacked(A, b, lo, hi)
+    n = P.shape[0]
+    rows = [i for i in range(len(d)) if np.isfinite(d[i])]
+    best = None
+    for k in range(n + 1):
+        for S in itertools.combinations(rows, k):
+            N = C[list(S)].T
+            if k and np.linalg.matrix_rank(N, tol=1e-10) < k:
+                continue
+            K = np.block([[P, N], [N.T, np.zeros((k, k))]])
+            sol = np.linalg.solve(K, np.concatenate([-q, d[list(S)]]))
+            z, u = sol[:n], sol[n:]
+            fin = np.isfinite(d)
+            viol = (C[fin] @ z - d[fin]) / (1 + np.abs(C[fin] @ z) + np.abs(d[fin]))
+            if viol.max(initial=-1.0) <= tol and np.all(u >= -tol * (1 + np.abs(u).max(initial=0.0))):
+                obj = 0.5 * z @ P @ z + q @ z
+                if best is None or obj < best[1]:
+                    best = (z, obj)
+    return best  # None: infeasible
+
+
+def random_qp(rng, n=N_SMALL, m=M_SMALL, kind="plain"):
+    M = rng.normal(size=(n, n))
+    P = M @ M.T + 0.1 * np.eye(n)
+    q = rng.normal(scale=3.0, size=n)
+    A = rng.normal(size=(m, n))
+    b = rng.uniform(-0.5, 1.5, m)
+    lo = -rng.uniform(0.2, 1.5, n)
+    hi = rng.uniform(0.2, 1.5, n)
+    if kind == "duplicate":  # duplicated and scaled copies of a row
+        A[1], b[1] = A[0], b[0]
+        A[2], b[2] = 2 * A[0], 2 * b[0]
+        A[3], b[3] = A[0] + 1e-3 * A[3], b[0] + 1.0
+    elif kind == "pinned":  # lo == hi
+        i = rng.integers(n)
+        lo[i] = hi[i] = rng.uniform(-0.5, 0.5)
+    elif kind == "inf":
+        lo[rng.random(n) < 0.4] = -np.inf
+        hi[rng.random(n) < 0.4] = np.inf
+        b[rng.random(m) < 0.3] = np.inf
+    elif kind == "weak":  # a row through the box-only solution: active with (near) zero multiplier
+        zb = np.asarray(solve_box_qp(P, q, lo, hi).z)
+        b = A @ zb + rng.uniform(0.2, 1.0, m)
+        b[0] = A[0] @ zb
+        A[1], b[1] = -A[0], -b[0]  # and its mirror: an equality through that point
+    elif kind == "bound_rows":  # rows of A equal to (or tighter than) box bounds
+        A[0] = 0.0
+        A[0, 0], b[0] = 1.0, hi[0]
+        A[1] = 0.0
+        A[1, 1], b[1] = -1.0, -lo[1] - 0.1
+    return P, q, A, b, lo, hi
+
+
+def objective(P, q, z):
+    return 0.5 * z @ P @ z + q @ z
+
+
+def j(*xs):
+    return tuple(jnp.asarray(x) for x in xs)
+
+
+def check_solution(sol, P, q, A, b, lo, hi, tol=1e-9):
+    z, y, ylo, yhi = (np.asarray(v) for v in (sol.z, sol.y, sol.y_lo, sol.y_hi))
+    assert int(sol.status) == RESULTS.SUCCESSFUL and bool(sol.converged) and not bool(sol.infeasible)
+    assert (y >= 0).all() and (ylo >= 0).all() and (yhi >= 0).all()
+    assert (z >= lo).all() and (z <= hi).all()
+    assert np_kkt(P, q, A, b, lo, hi, z, y, ylo, yhi) <= tol
+    assert float(sol.kkt_error) <= tol
+
+
+_exact = jax.jit(solve_qp_core)
+
+
+# ----------------------------------------------------------------------------- exact solver
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_exact_vs_enumeration(kind):
+    rng = np.random.default_rng(100 + KINDS.index(kind))
+    n_feasible = 0
+    for _ in range(SEEDS_PER_KIND):
+        inst = random_qp(rng, kind=kind)
+        ref = enumerate_qp(*inst)
+        sol = _exact(*j(*inst))
+        if ref is None:
+            assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
+            assert np.isfinite(np.asarray(sol.z)).all()
+            continue
+        n_feasible += 1
+        check_solution(sol, *inst)
+        np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
+        obj = objective(inst[0], inst[1], np.asarray(sol.z))
+        assert abs(obj - ref[1]) <= 1e-10 * (1 + abs(ref[1]))
+    assert n_feasible >= 4  # >= 30 feasible instances over the 6 kinds
+
+
+def test_degenerate_special_cases():
+    rng = np.random.default_rng(7)
+    P, q, A, b, lo, hi = random_qp(rng)
+    # every variable pinned: z = lo = hi, whatever A (b loose)
+    lo2 = rng.uniform(-0.5, 0.5, N_SMALL)
+    sol = _exact(*j(P, q, A, np.abs(A) @ np.ones(N_SMALL) + 1.0, lo2, lo2))
+    np.testing.assert_array_equal(np.asarray(sol.z), lo2)
+    check_solution(sol, P, q, A, np.abs(A) @ np.ones(N_SMALL) + 1.0, lo2, lo2)
+    # all rows of A identical: only one can be active, the result is the single-row solution
+    A6 = np.tile(A[:1], (M_SMALL, 1))
+    b6 = np.full(M_SMALL, -0.3)
+    sol6 = _exact(*j(P, q, A6, b6, lo, hi))
+    check_solution(sol6, P, q, A6, b6, lo, hi)
+    ref = enumerate_qp(P, q, A6[:1], b6[:1], lo, hi)
+    np.testing.assert_allclose(np.asarray(sol6.z), ref[0], atol=1e-10)
+    assert int(np.asarray(sol6.active).sum()) <= 1
+    # zero rows: b >= 0 harmless
+    A0 = A.copy()
+    A0[2] = 0.0
+    b0 = b.copy()
+    b0[2] = 0.0
+    check_solution(_exact(*j(P, q, A0, b0, lo, hi)), P, q, A0, b0, lo, hi)
+    # unconstrained (all b = inf, infinite box): z = -P^-1 q, 0 iterations
+    inf = np.full(N_SMALL, np.inf)
+    solu = _exact(*j(P, q, A, np.full(M_SMALL, np.inf), -inf, inf))
+    np.testing.assert_allclose(np.asarray(solu.z), -np.linalg.solve(P, q), rtol=1e-12)
+    assert int(solu.iterations) == 0
+
+
+def test_box_only_vs_solve_box_qp():
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        P, q, _, _, lo, hi = random_qp(rng, n=6)
+        sol = solve_qp(P, q, lo=lo, hi=hi)
+        ref = solve_box_qp(P, q, lo, hi)
+        np.testing.assert_allclose(np.asarray(sol.z), np.asarray(ref.z), atol=1e-12)
+        check_solution(sol, P, q, np.zeros((0, 6)), np.zeros(0), lo, hi)
+
+
+def _slsqp(P, q, A, b, lo, hi):
+    fin = np.isfinite(b)
+    cons = [{"type": "ineq", "fun": lambda z: b[fin] - A[fin] @ z, "jac": lambda z: -A[fin]}]
+    bounds = [(None if not np.isfinite(a) else a, None if not np.isfinite(c) else c) for a, c in zip(lo, hi)]
+    z0 = np.clip(np.zeros(len(q)), lo, hi)
+    r = minimize(lambda z: objective(P, q, z), z0, jac=lambda z: P @ z + q, method="SLSQP", bounds=bounds,
+                 constraints=cons, options={"ftol": 1e-12, "maxiter": 1000})
+    assert r.success, r.message
+    return r.x
+
+
+def mpc_qp(rng, Np=10, nu=2, nx=4, margin=0.6):
+    """Condensed MPC QP: z the stacked inputs in [-1, 1]; A z <= b the state bounds over the horizon."""
+    Ad = rng.normal(size=(nx, nx))
+    Ad = 0.95 * Ad / np.abs(np.linalg.eigvals(Ad)).max() + 0.05 * np.eye(nx)
+    Bd = rng.normal(size=(nx, nu))
+    x0 = 2.0 * rng.normal(size=nx)
+    Phi = np.zeros((Np * nx, nx))
+    Gam = np.zeros((Np * nx, Np * nu))
+    Ak = np.eye(nx)
+    for k in range(Np):
+        Ak = Ad @ Ak
+        Phi[k * nx:(k + 1) * nx] = Ak
+        for i in range(k + 1):
+            Gam[k * nx:(k + 1) * nx, i * nu:(i + 1) * nu] = np.linalg.matrix_power(Ad, k - i) @ Bd
+    P = Gam.T @ Gam + 0.1 * np.eye(Np * nu)
+    P = 0.5 * (P + P.T)
+    q = Gam.T @ (Phi @ x0 - np.tile(rng.normal(size=nx), Np))
+    xf = Gam @ rng.uniform(-0.5, 0.5, Np * nu)  # a feasible trajectory (minus the free response)
+    A = np.vstack([Gam, -Gam])
+    b = np.concatenate([xf + rng.uniform(0.05, margin, Np * nx), -xf + rng.uniform(0.05, margin, Np * nx)])
+    return P, q, A, b, -np.ones(Np * nu), np.ones(Np * nu)
+
+
+def test_exact_vs_scipy_larger():
+    rng = np.random.default_rng(11)
+    insts = []
+    for kind in ("plain", "inf"):
+        P, q, A, b, lo, hi = random_qp(rng, n=12, m=30, kind=kind)
+        zf = 0.5 * np.clip(rng.uniform(-1, 1, 12), lo, hi)  # feasible by construction
+        b = np.where(np.isfinite(b), A @ zf + rng.uniform(0.0, 1.0, 30), np.inf)
+        insts.append((P, q, A, b, lo, hi))
+    insts += [mpc_qp(rng) for _ in range(2)]
+    for inst in insts:
+        sol = solve_qp(*inst)
+        check_solution(sol, *inst)
+        zs = _slsqp(*inst)
+        z = np.asarray(sol.z)
+        np.testing.assert_allclose(z, zs, atol=1e-5)
+        # the exact solution is at least as good as SLSQP's (which may be slightly infeasible)
+        assert objective(inst[0], inst[1], z) <= objective(inst[0], inst[1], zs) + 1e-7
+        assert int(np.asarray(sol.active).sum()) > 0  # the rows matter
+
+
+def infeasible_instances():
+    rng = np.random.default_rng(5)
+    P, q, A, b, lo, hi = random_qp(rng)
+    out = []
+    A1, b1 = A.copy(), b.copy()  # a z <= -1 and -a z <= -1 (a z >= 1)
+    A1[1], b1[0], b1[1] = -A1[0], -1.0, -1.0
+    out.append((P, q, A1, b1, lo, hi))
+    A2, b2 = A.copy(), b.copy()  # sum z >= n + 1 with z <= 1
+    A2[0], b2[0] = -np.ones(N_SMALL), -(N_SMALL + 1.0)
+    out.append((P, q, A2, b2, lo, np.ones(N_SMALL)))
+    A3, b3 = A.copy(), b.copy()  # a zero row with b < 0
+    A3[3], b3[3] = 0.0, -1e-3
+    out.append((P, q, A3, b3, lo, hi))
+    A4, b4 = A.copy(), np.full(M_SMALL, np.inf)  # pinned variable against a row
+    lo4, hi4 = lo.copy(), hi.copy()
+    lo4[0] = hi4[0] = 0.5
+    A4[2] = 0.0
+    A4[2, 0], b4[2] = 1.0, 0.4
+    out.append((P, q, A4, b4, lo4, hi4))
+    return out
+
+
+def test_infeasible():
+    for inst in infeasible_instances():
+        assert enumerate_qp(*inst) is None
+        sol = solve_qp(*inst)
+        z = np.asarray(sol.z)
+        assert bool(sol.infeasible) and not bool(sol.converged)
+        assert int(sol.status) == RESULTS.INFEASIBLE
+        assert np.isfinite(z).all() and (z >= inst[4]).all() and (z <= inst[5]).all()
+        for v in (sol.y, sol.y_lo, sol.y_hi, sol.kkt_error):
+            assert np.isfinite(np.asarray(v)).all()
+        sa = solve_qp_admm(*inst)
+        assert bool(sa.infeasible) and int(sa.status) == RESULTS.INFEASIBLE
+        assert np.isfinite(np.asarray(sa.z)).all()
+    assert "infeasible" in RESULTS.message(RESULTS.INFEASIBLE)
+
+
+def test_jit_vmap_batch():
+    rng = np.random.default_rng(21)
+    insts = [random_qp(rng, kind=KINDS[i % len(KINDS)]) for i in range(7)] + infeasible_instances()[:1]
+    batch = [np.stack(x) for x in zip(*insts)]
+    sb = jax.jit(jax.vmap(solve_qp_core))(*j(*batch))
+    assert isinstance(sb, IneqQPSolution)
+    for i, inst in enumerate(insts):
+        s1 = solve_qp(*inst)
+        for name in ("z", "y", "y_lo", "y_hi"):
+            np.testing.assert_allclose(np.asarray(getattr(sb, name)[i]), np.asarray(getattr(s1, name)), atol=1e-12)
+        for name in ("active", "active_lo", "active_hi", "iterations", "status", "infeasible"):
+            np.testing.assert_array_equal(np.asarray(getattr(sb, name)[i]), np.asarray(getattr(s1, name)))
+    assert bool(sb.infeasible[-1]) and np.isfinite(np.asarray(sb.z)).all()
+
+
+def test_gradient_vs_finite_differences():
+    rng = np.random.default_rng(4)
+    P, q, A, b, lo, hi = random_qp(rng)
+    sol = solve_qp(P, q, A, b, lo, hi)
+    check_solution(sol, P, q, A, b, lo, hi)
+    # a margin from active-set changes: active rows have clear multipliers, inactive clear slack
+    C, d = stacked(A, b, lo, hi)
+    u = np.concatenate([sol.y, sol.y_hi, sol.y_lo])
+    act = np.concatenate([sol.active, sol.active_hi, sol.active_lo])
+    slack = d - C @ np.asarray(sol.z)
+    assert act.any() and (u[act] > 1e-2).all() and (slack[~act] > 1e-2).all()
+    w = rng.normal(size=N_SMALL)
+
+    def f(q_, b_, lo_, hi_):
+        z = solve_qp_core(P, q_, A, b_, lo_, hi_).z
+        return w @ z + 0.5 * z @ z
+
+    grads = jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))(*j(q, b, lo, hi))
+    fj = jax.jit(f)
+    h = 1e-6
+    args = [q, b, lo, hi]
+    for k, g in enumerate(grads):
+        fd = np.zeros_like(args[k])
+        for i in range(len(fd)):
+            e = np.zeros_like(args[k])
+            e[i] = h
+            ap = [a + e if t == k else a for t, a in enumerate(args)]
+            am = [a - e if t == k else a for t, a in enumerate(args)]
+            fd[i] = (float(fj(*j(*ap))) - float(fj(*j(*am)))) / (2 * h)
+        np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-6, atol=1e-8)
+    assert np.abs(np.asarray(grads[1])).max() > 1e-3  # some active row of A contributes
+
+
+def test_maxiter_status():
+    rng = np.random.default_rng(6)
+    inst = mpc_qp(rng)
+    sol = solve_qp(*inst, maxiter=1)
+    assert int(sol.status) == RESULTS.MAX_STEPS_REACHED and not bool(sol.converged)
+    assert np.isfinite(np.asarray(sol.z)).all()
+
+
+# ----------------------------------------------------------------------------- ADMM
+# (few distinct shapes / static settings: every one is a compilation)
+
+ADMM_TIGHT = dict(polish=False, eps_abs=1e-8, eps_rel=1e-8, maxiter=20000)
+
+
+def test_admm_vs_exact():
+    rng = np.random.default_rng(8)
+    insts = [random_qp(rng, kind=KINDS[i % len(KINDS)]) for i in range(12)]
+    n_checked = 0
+    for inst in insts:
+        se = _exact(*j(*inst))
+        if bool(se.infeasible):
+            continue
+        n_checked += 1
+        sp = solve_qp_admm(*inst)  # polished: exact
+        assert int(sp.status) == RESULTS.SUCCESSFUL
+        np.testing.assert_allclose(np.asarray(sp.z), np.asarray(se.z), atol=1e-8)
+        assert np_kkt(*inst, *(np.asarray(v) for v in (sp.z, sp.y, sp.y_lo, sp.y_hi))) <= 1e-9
+        sn = solve_qp_admm(*inst, **ADMM_TIGHT)  # unpolished, to its tolerance
+        assert int(sn.status) == RESULTS.SUCCESSFUL
+        np.testing.assert_allclose(np.asarray(sn.z), np.asarray(se.z), atol=1e-5)
+        assert float(sn.kkt_error) <= 1e-6
+    assert n_checked >= 8
+    # not converged within maxiter
+    sm = solve_qp_admm(*insts[0], **{**ADMM_TIGHT, "maxiter": 25})
+    assert int(sm.status) == RESULTS.MAX_STEPS_REACHED and not bool(sm.converged)
+    assert np.isfinite(np.asarray(sm.z)).all()
+
+
+def test_admm_mpc_and_warm_start():
+    rng = np.random.default_rng(10)
+    for _ in range(2):
+        inst = mpc_qp(rng)
+        se, sa = solve_qp(*inst), solve_qp_admm(*inst)
+        assert int(sa.status) == RESULTS.SUCCESSFUL
+        np.testing.assert_allclose(np.asarray(sa.z), np.asarray(se.z), atol=1e-8)
+        assert float(sa.kkt_error) <= 1e-9
+    # warm start from the solution of a perturbed problem: fewer iterations
+    inst2 = (inst[0], inst[1] + 1e-3 * rng.normal(size=len(inst[1]))) + inst[2:]
+    s2 = solve_qp_admm(*inst2)
+    y0 = np.concatenate([sa.y, sa.y_hi - sa.y_lo])
+    sw = solve_qp_admm(*inst2, x0=sa.z, y0=y0)
+    assert int(sw.status) == RESULTS.SUCCESSFUL and int(sw.iterations) <= int(s2.iterations)
+    np.testing.assert_allclose(np.asarray(sw.z), np.asarray(solve_qp(*inst2).z), atol=1e-8)
+
+
+def test_admm_vmap():
+    rng = np.random.default_rng(9)
+    insts = [random_qp(rng) for _ in range(4)]
+    batch = [np.stack(x) for x in zip(*insts)]
+    sb = jax.jit(jax.vmap(solve_qp_admm_core))(*j(*batch))
+    se = jax.vmap(solve_qp_core)(*j(*batch))
+    np.testing.assert_array_equal(np.asarray(sb.infeasible), np.asarray(se.infeasible))
+    ok = ~np.asarray(se.infeasible)
+    np.testing.assert_allclose(np.asarray(sb.z)[ok], np.asarray(se.z)[ok], atol=1e-8)
+    for i in np.flatnonzero(ok):
+        np.testing.assert_allclose(np.asarray(sb.z[i]), np.asarray(solve_qp_admm(*insts[i]).z), atol=1e-12)
+
+
+def test_admm_vs_jaxopt_boxosqp():
+    jaxopt = pytest.importorskip("jaxopt")
+    rng = np.random.default_rng(12)
+    n, m = N_SMALL, M_SMALL
+    P, q, A, b, lo, hi = random_qp(rng)
+    C = np.vstack([A, np.eye(n)])
+    lvec = np.concatenate([np.full(m, -np.inf), lo])
+    uvec = np.concatenate([b, hi])
+    osqp = jaxopt.BoxOSQP(tol=1e-9, maxiter=20000)
+    ref = osqp.run(params_obj=(jnp.asarray(P), jnp.asarray(q)), params_eq=jnp.asarray(C),
+                   params_ineq=(jnp.asarray(lvec), jnp.asarray(uvec))).params.primal[0]
+    se = solve_qp(P, q, A, b, lo, hi)
+    sa = solve_qp_admm(P, q, A, b, lo, hi)
+    assert bool(se.converged)
+    np.testing.assert_allclose(np.asarray(se.z), np.asarray(ref), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(sa.z), np.asarray(ref), atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _bad_cases():
+    P, q, A, b, lo, hi = random_qp(np.random.default_rng(0))
+    Pn = P.copy()
+    Pn[0, 0] = np.nan
+    qn = q.copy()
+    qn[1] = np.nan
+    An = A.copy()
+    An[0, 0] = np.nan
+    bm = b.copy()
+    bm[0] = -np.inf
+    bn = b.copy()
+    bn[0] = np.nan
+    lo_bad = lo.copy()
+    lo_bad[0] = hi[0] + 1.0
+    lo_inf = lo.copy()
+    lo_inf[0] = np.inf
+    hi_inf = hi.copy()
+    hi_inf[0] = -np.inf
+    Pnsym = P.copy()
+    Pnsym[0, 1] += 1.0
+    return [
+        ("P", (P[:3], q, A, b, lo, hi)),
+        ("P", (Pn, q, A, b, lo, hi)),
+        ("P", (-P, q, A, b, lo, hi)),
+        ("P", (Pnsym, q, A, b, lo, hi)),
+        ("P", (np.zeros((N_SMALL, N_SMALL)), q, A, b, lo, hi)),
+        ("q", (P, q[:3], A, b, lo, hi)),
+        ("q", (P, qn, A, b, lo, hi)),
+        ("A", (P, q, A[:, :3], b, lo, hi)),
+        ("A", (P, q, An, b, lo, hi)),
+        ("b", (P, q, A, b[:3], lo, hi)),
+        ("b", (P, q, A, bm, lo, hi)),
+        ("b", (P, q, A, bn, lo, hi)),
+        ("b", (P, q, None, b, lo, hi)),
+        ("lo", (P, q, A, b, lo[:2], hi)),
+        ("lo", (P, q, A, b, lo_bad, hi)),
+        ("lo", (P, q, A, b, lo_inf, hi)),
+        ("hi", (P, q, A, b, lo, hi_inf)),
+    ]
+
+
+@pytest.mark.parametrize("solver", [solve_qp, solve_qp_admm])
+def test_bad_input_raises(solver):
+    for name, args in _bad_cases():
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            solver(*args)
+    P, q, A, b, lo, hi = random_qp(np.random.default_rng(0))
+    if solver is solve_qp_admm:
+        for kw in ({"rho": 0.0}, {"alpha": 2.0}, {"sigma": -1.0}, {"check_every": 0}):
+            with pytest.raises(ValueError, match=f"`{next(iter(kw))}`"):
+                solver(P, q, A, b, lo, hi, **kw)
+        with pytest.raises(ValueError, match="`x0`"):
+            solver(P, q, A, b, lo, hi, x0=np.zeros(2))
+        with pytest.raises(ValueError, match="`y0`"):
+            solver(P, q, A, b, lo, hi, y0=np.zeros(2))
