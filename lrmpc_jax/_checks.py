@@ -7,8 +7,8 @@ status codes instead). Every error names the argument and what was expected.
 
 from __future__ import annotations
 
-import numpy as np
 import jax
+import numpy as np
 
 
 def is_concrete(*xs) -> bool:

@@ -1,4 +1,4 @@
-"""A soft sensor: extended Kalman filter of the full state from the noisy output (SPEC section 7).
+"""A soft sensor: extended Kalman filter of the full state from the noisy output (the paper's section 7).
 
 The paper's controllers see the whole state [X, Q, S] while only X is measured
 online in practice. :class:`EKF` estimates it from the noisy output with the
@@ -19,7 +19,7 @@ a closed loop with ``lj.simulate(..., estimator=lj.EKF.default(prob))``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple, Optional
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,7 +67,7 @@ class EKF:
     P0: Any
 
     @classmethod
-    def make(cls, prob, process_cov, meas_var, x0=None, P0=None) -> "EKF":
+    def make(cls, prob, process_cov, meas_var, x0=None, P0=None) -> EKF:
         """Checked constructor. ``x0`` defaults to ``prob.x0``; ``P0`` to diag((0.2 |x0|)^2)."""
         nx = prob.model.nx
         x0 = np.asarray(prob.x0 if x0 is None else x0, np.float64)
@@ -82,11 +82,11 @@ class EKF:
         mv = np.asarray(meas_var, np.float64)
         if mv.ndim != 0 or not np.isfinite(mv) or mv <= 0:
             raise ValueError(f"`meas_var` must be a finite number > 0, got {meas_var!r}")
-        f = lambda a: jnp.asarray(a, jnp.float64)  # noqa: E731
+        f = lambda a: jnp.asarray(a, jnp.float64)
         return cls(prob, f(process_cov), f(mv), f(x0), f(P0))
 
     @classmethod
-    def default(cls, prob, meas_std: float = 0.1, process_rel_std: float = 0.01, x0=None, P0=None) -> "EKF":
+    def default(cls, prob, meas_std: float = 0.1, process_rel_std: float = 0.01, x0=None, P0=None) -> EKF:
         """A filter for the paper's setting: output noise ``meas_std`` (the simulator's 0.1 by
         default) and process noise of ``process_rel_std`` times |x0| per sample and state
         (it absorbs the plant-model mismatch)."""

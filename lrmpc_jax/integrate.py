@@ -8,10 +8,9 @@ Y = [y_{k+1}, ..., y_{k+Np}].
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from collections.abc import Callable
+from typing import Optional
 
-import jax
-import jax.numpy as jnp
 from jax import lax
 
 #: how many RK4 steps the inner loop unrolls (speed/compile-time trade-off).

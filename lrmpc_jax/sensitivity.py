@@ -14,6 +14,9 @@ from jax import lax
 from . import _checks
 from .integrate import predict, rk4_step, rollout, step_sample
 
+__all__ = ["linearize", "linearize_core", "sample_jacobians", "jacobians_along", "chain_sensitivities",
+           "substep_states", "check_mpc_inputs", "predict", "rk4_step", "rollout", "step_sample"]
+
 
 def substep_states(model, x, u_seq, w, theta, Td: float, n_sub: int):
     """The nominal rollout with every RK4 substep state recorded.

@@ -54,7 +54,7 @@ def spec(prob, R=None):
 def cases():
     rng = np.random.default_rng(3)
     out = []
-    for i in range(10):
+    for _ in range(10):
         x = rng.uniform([0.3, 0.3], [2.0, 1.6])
         y_ref = np.tile(rng.uniform([0.4, 0.4], [1.8, 1.5]), (NP, 1))
         u_ref = np.tile(rng.uniform([0.1, 0.1], [0.5, 0.4]), (NP, 1))

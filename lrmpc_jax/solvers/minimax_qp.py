@@ -19,6 +19,7 @@ from jax import lax
 
 from .qp import blocking_bound
 
+
 class MinimaxQPSolution(NamedTuple):
     """Result of :func:`minimax_qp`.
 

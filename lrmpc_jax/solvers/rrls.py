@@ -53,11 +53,10 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from .. import _checks
 from .. import _results as RES
-from jax import lax
-
 from .linesearch import GoldenResult, golden_section, grid_search
 from .qp import solve_box_qp_core
 
@@ -408,7 +407,7 @@ def rrls(A, b, C, V, W, gamma, lo, hi, *, iterations: int = 40, search: str = "s
     """
     if _checks.is_concrete(A, b, C, V, W, gamma, lo, hi):
         _check_rrls_inputs(A, b, C, V, W, gamma, lo, hi)
-    f64 = lambda a: jnp.asarray(a, jnp.float64)  # noqa: E731
+    f64 = lambda a: jnp.asarray(a, jnp.float64)
     sol = _rrls_jit(f64(A), f64(b), f64(C), f64(V), f64(W), f64(gamma), f64(lo), f64(hi),
                     iterations=iterations, search=search)
     return sol if full_output else (sol.z, sol.lam, sol.value)
@@ -444,6 +443,6 @@ def rrls_lower_level(A, b, C, V, W, gamma, lo, hi, lam, *, literal_pinv: bool = 
     """
     if _checks.is_concrete(A, b, C, V, W, gamma, lo, hi):
         _check_rrls_inputs(A, b, C, V, W, gamma, lo, hi)
-    f64 = lambda a: jnp.asarray(a, jnp.float64)  # noqa: E731
+    f64 = lambda a: jnp.asarray(a, jnp.float64)
     return _lower_level_at(f64(A), f64(b), f64(C), f64(V), f64(W), f64(gamma), f64(lo), f64(hi), f64(lam),
                            literal_pinv)

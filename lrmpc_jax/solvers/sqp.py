@@ -40,7 +40,8 @@ last subproblem did not converge) or LINESEARCH_FAILED.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
