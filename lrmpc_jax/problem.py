@@ -46,6 +46,10 @@ class Problem:
         y_min, y_max: [ny] bounds on the predicted outputs, likewise.
         x_soft, y_soft: [nx] / [ny] exact-penalty weights of soft constraints
             (0: hard); see the theory page.
+        constraint_layout: the rows of the state/output constraints of one stage
+            (static): ``(kind, index, side, weight)`` with kind ``"x"`` or ``"y"``,
+            side +1 for an upper and -1 for a lower bound, weight the soft penalty
+            (0: hard). Built by :func:`make_problem` from the finite bounds.
         references: optional ``references(prob, steps) -> (u_ref, y_ref, ...)``
             giving the problem's default reference sequences of length
             ``steps + Np`` (static); :func:`~lrmpc_jax.monte_carlo` and
@@ -72,6 +76,7 @@ class Problem:
     y_max: Any = None
     x_soft: Any = None
     y_soft: Any = None
+    constraint_layout: tuple = ()
 
     # ------------------------------------------------------------------ derived
     @property
@@ -145,7 +150,7 @@ jax.tree_util.register_dataclass(
     Problem,
     data_fields=["V", "W", "u_min", "u_max", "theta_nom", "dtheta_max", "w", "x0", "R", "x_min", "x_max", "y_min",
                  "y_max", "x_soft", "y_soft"],
-    meta_fields=["model", "Np", "Ts", "Td", "references"],
+    meta_fields=["model", "Np", "Ts", "Td", "references", "constraint_layout"],
 )
 
 
@@ -171,6 +176,7 @@ def make_problem(
     y_max=None,
     x_soft=None,
     y_soft=None,
+    constraint_layout=None,
 ) -> Problem:
     """Build and validate a :class:`Problem` (raises ``ValueError`` naming the field).
 
@@ -220,6 +226,9 @@ def make_problem(
         _checks.check_array("w", w, (model.nw,))
         _checks.check_array("x0", x0, (model.nx,))
         model.check_state("x0", x0)
+    if constraint_layout is None or _checks.is_concrete(x_min, x_max, y_min, y_max, x_soft, y_soft):
+        constraint_layout = _layout(x_min, x_max, x_soft, y_min, y_max, y_soft) \
+            if _checks.is_concrete(x_min, x_max, y_min, y_max, x_soft, y_soft) else ()
     if references is not None and not callable(references):
         raise ValueError(f"`references` must be None or a function (prob, steps) -> (u_ref, y_ref), "
                          f"got {type(references).__name__}")
@@ -233,8 +242,23 @@ def make_problem(
         Ts=float(Ts),
         Td=float(Td),
         references=references,
+        constraint_layout=tuple(constraint_layout),
         **{k: as_f64(v) for k, v in arrays.items()},
     )
+
+
+def _layout(x_min, x_max, x_soft, y_min, y_max, y_soft):
+    """The static constraint rows of one stage: (kind, index, side, soft weight)."""
+    rows = []
+    for kind, lo, hi, soft in (("x", x_min, x_max, x_soft), ("y", y_min, y_max, y_soft)):
+        if lo is None:
+            continue
+        lo, hi, soft = (np.asarray(a, np.float64) for a in (lo, hi, soft))
+        for i in range(lo.shape[0]):
+            for side, b in ((1, hi[i]), (-1, lo[i])):
+                if np.isfinite(b):
+                    rows.append((kind, i, side, float(soft[i])))
+    return tuple(rows)
 
 
 def _constraint_side(name, lo, hi, soft, n):

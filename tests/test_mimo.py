@@ -212,3 +212,77 @@ def test_bad_solve_input_names_the_argument(prob_rate):
         lj.Model(rhs=tanks_rhs, output=lambda x: x, nx=2, nw=1, ntheta=2, nu=2, ny=2, measured_output_index=(0,))
     with pytest.raises(ValueError, match="`nu`"):
         lj.Model(rhs=tanks_rhs, output=lambda x: x, nx=2, nw=1, ntheta=2, nu=0)
+
+
+# ---------------------------------------------------------------- state and output constraints
+
+XMAX = np.array([1.15, 1.25])
+
+
+def make_constrained(kind):
+    if kind == "hard-x":
+        return make(R=np.diag([0.5, 0.3]), x_max=XMAX, x_min=[0.2, 0.2])
+    if kind == "soft-x":
+        return make(R=np.diag([0.5, 0.3]), x_max=XMAX, x_soft=[50.0, 50.0])
+    return make(R=np.diag([0.5, 0.3]), y_max=XMAX)
+
+
+def spec_constrained(prob, kind):
+    base = dict(f=tanks_np, Ts=TS, n_sub=NSUB, Np=NP, nu=2, nx=2, u_min=[0.0, 0.0], u_max=[0.6, 0.5],
+                V=np.asarray(prob.V), W=np.asarray(prob.W), R=[0.5, 0.3], ny=2, output=lambda x: x)
+    if kind == "hard-x":
+        return ref.NMPCSpec(**base, x_max=XMAX, x_min=[0.2, 0.2])
+    if kind == "soft-x":
+        return ref.NMPCSpec(**base, x_soft_max=XMAX, soft_penalty=[50.0, 50.0])
+    return ref.NMPCSpec(**base, y_max=XMAX)
+
+
+CON_CASES = [(np.array([0.9, 1.0]), np.tile([0.35, 0.23], (NP, 1)), np.tile(yr, (NP, 1)), np.array([0.3, 0.2]))
+             for yr in ([1.5, 1.6], [1.3, 1.0], [0.9, 1.4], [1.0, 1.0], [2.0, 2.0])]
+
+
+@pytest.mark.parametrize("kind", ["hard-x", "soft-x", "hard-y"])
+@pytest.mark.parametrize("k", range(len(CON_CASES)))
+def test_constrained_nmpc_matches_slsqp(kind, k):
+    prob = make_constrained(kind)
+    x, u_ref, y_ref, u_prev = CON_CASES[k]
+    sol = lj.NMPC(prob).solve(x, u_ref, y_ref, u_prev=u_prev)
+    r = ref.solve_nmpc(spec_constrained(prob, kind), x, np.asarray(prob.theta_nom), u_ref, y_ref, u_prev)
+    assert bool(sol.converged), int(sol.status)
+    np.testing.assert_allclose(np.asarray(sol.u), r.u, atol=1e-6)
+    assert abs(float(sol.value) - r.cost) <= 1e-9 * max(1.0, abs(r.cost))
+    X, _ = ref.predict(spec_constrained(prob, kind), x, np.asarray(sol.u), np.asarray(prob.theta_nom))
+    if kind != "soft-x":
+        assert np.all(X <= XMAX + 1e-9)
+
+
+def test_constraints_are_active_in_the_cases():
+    prob = make_constrained("hard-x")
+    free = make(R=np.diag([0.5, 0.3]))
+    active = 0
+    for x, u_ref, y_ref, u_prev in CON_CASES:
+        u = lj.NMPC(free).solve(x, u_ref, y_ref, u_prev=u_prev).u
+        X, _ = ref.predict(spec_constrained(prob, "hard-x"), x, np.asarray(u), np.asarray(prob.theta_nom))
+        active += bool(np.any(X > XMAX + 1e-6))
+    assert active >= 2
+
+
+def test_soft_equals_hard_when_penalty_is_large():
+    hard, soft = make_constrained("hard-x"), make(R=np.diag([0.5, 0.3]), x_max=XMAX, x_min=[0.2, 0.2],
+                                                   x_soft=[1e4, 1e4])
+    for x, u_ref, y_ref, u_prev in CON_CASES[:3]:
+        a = lj.NMPC(hard).solve(x, u_ref, y_ref, u_prev=u_prev)
+        b = lj.NMPC(soft).solve(x, u_ref, y_ref, u_prev=u_prev)
+        np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), atol=1e-7)
+
+
+def test_infeasible_hard_constraints_are_reported_not_nan():
+    """h1 <= 0.3 from h1 = 0.9 cannot be met within one sample with q1 >= 0: INFEASIBLE,
+    a finite input inside the box, never NaN."""
+    prob = make(x_max=[0.3, 5.0])
+    sol = lj.NMPC(prob).solve(np.array([0.9, 1.0]), np.tile([0.35, 0.23], (NP, 1)), np.tile([1.0, 1.0], (NP, 1)))
+    assert int(sol.status) == lj.RESULTS.INFEASIBLE and not bool(sol.converged)
+    u = np.asarray(sol.u)
+    assert np.all(np.isfinite(u)) and np.all(u >= 0) and np.all(u <= np.array([0.6, 0.5]) + 1e-12)
+    # the least-violating input empties tank 1 as fast as possible: q1 = 0 on the first move
+    assert u[0, 0] <= 1e-6

@@ -17,13 +17,16 @@ from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _results as RES
+from .. import constraints as con
 from ..horizon import input_cost
 from ..integrate import predict
 from ..problem import Problem
 from ..sensitivity import chain_sensitivities, jacobians_along, substep_states
 from ..solvers.implicit import implicit_box_argmin
+from ..solvers.ineq_qp import solve_qp_core
 from ..solvers.qp import solve_box_qp_core
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
@@ -145,6 +148,8 @@ class NMPC(Controller):
         # theorem at the solution (lrmpc_jax.solvers.implicit), so the closed loop is
         # differentiable end to end.
         sol = self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
+        if prob.constraint_layout:
+            return sol  # constrained: no implicit gradients (the active constraints would enter)
         n = prob.Np * prob.model.nu
         lo = jnp.broadcast_to(prob.u_lo, (n,))
         hi = jnp.broadcast_to(prob.u_hi, (n,))
@@ -152,6 +157,8 @@ class NMPC(Controller):
         return sol._replace(u=jnp.where(sol.fallback, sol.u, z.reshape(prob.u_shape)))
 
     def _solve_nograd(self, prob, x, u_ref, y_ref, w, theta, u_prev, *, warm):
+        if prob.constraint_layout:
+            return self._solve_constrained(prob, x, u_ref, y_ref, w, theta, u_prev, warm=warm)
         V, W = prob.V, prob.W
         w = prob.w if w is None else w
         lo, hi = prob.u_lo, prob.u_hi
@@ -188,6 +195,93 @@ class NMPC(Controller):
         ok = jnp.all(jnp.isfinite(s.u)) & jnp.isfinite(s.merit)
         u = fallback(ok, s.u.reshape(prob.u_shape), u_ref, prob.u_min, prob.u_max)
         return NMPCSolution(**self._common(u, s.merit, s.success, s.status, ~ok, s.iterations),
+                            qp_iterations=s.qp_iterations, projected_gradient=s.kkt)
+
+
+    def _solve_constrained(self, prob, x, u_ref, y_ref, w, theta, u_prev, *, warm):
+        """Gauss-Newton SQP with the linearised state/output rows in the QP and an l1 merit.
+
+        QP in (d, eps): min g'd + 1/2 d'Hd + rho'eps (+ a vanishing curvature on eps)
+        s.t. the input box, r_h + G_h d <= 0 (hard rows), r_s + G_s d - eps <= 0,
+        eps >= 0 (soft rows), solved exactly by the dual active-set method of
+        :mod:`lrmpc_jax.solvers.ineq_qp`. Merit: cost + soft penalty + nu * hard
+        violation, nu >= 2 max hard multiplier (updated every iteration).
+        """
+        V, W = prob.V, prob.W
+        w = prob.w if w is None else w
+        lo, hi = prob.u_lo, prob.u_hi
+        z_ref, r_ref = u_ref.reshape(-1), y_ref.reshape(-1)
+        n = z_ref.shape[0]
+        Rw = con.rows(prob)
+        hard_i, soft_i = np.flatnonzero(Rw.hard), np.flatnonzero(Rw.soft)
+        nh, ns = hard_i.size, soft_i.size
+        rho = jnp.asarray(Rw.weight[soft_i])
+        lo_b = jnp.broadcast_to(lo, (n,))
+        hi_b = jnp.broadcast_to(hi, (n,))
+        tol = self.tol
+
+        def evaluate(z):
+            xs, xsub = substep_states(prob.model, x, z.reshape(prob.u_shape), w, theta, prob.Td, prob.n_sub)
+            ys = jax.vmap(prob.model.output)(xs)
+            r = ys.reshape(-1) - r_ref
+            c_in = input_cost(prob, z, z_ref, u_prev)[0] if prob.R is not None else (z - z_ref) @ V @ (z - z_ref)
+            rows = con.values(prob, Rw, xs, ys)
+            hsum, spen, hmax = con.violations(Rw, rows)
+            cost = c_in + r @ W @ r
+            return cost + spen, (xs, xsub, rows, cost + spen, hsum, hmax)
+
+        def merit(aux, nu):
+            return aux[3] + nu * aux[4]
+
+        def step(z, m, aux, nu):
+            xs, xsub, rows, obj, hsum, _ = aux
+            A, B, T = jacobians_along(prob, xsub, z.reshape(prob.u_shape), w, theta, wrt_theta=False)
+            J, _, Xu, _ = chain_sensitivities(prob, xs, A, B, T, states=True)
+            r = jax.vmap(prob.model.output)(xs).reshape(-1) - r_ref
+            if prob.R is None:
+                g = 2.0 * (V @ (z - z_ref) + J.T @ (W @ r))
+                H = 2.0 * (V + J.T @ W @ J)
+            else:
+                _, gi, Hi = input_cost(prob, z, z_ref, u_prev)
+                g = gi + 2.0 * (J.T @ (W @ r))
+                H = Hi + 2.0 * (J.T @ W @ J)
+            H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / n * jnp.eye(n)
+            Gr = con.jacobian(Rw, Xu, J)
+            mu = 1e-9 * (1.0 + jnp.trace(H) / n)
+            P = jnp.block([[H, jnp.zeros((n, ns))], [jnp.zeros((ns, n)), mu * jnp.eye(ns)]])
+            q = jnp.concatenate([g, rho])
+            A_qp = jnp.concatenate([jnp.concatenate([Gr[hard_i], jnp.zeros((nh, ns))], axis=1),
+                                    jnp.concatenate([Gr[soft_i], -jnp.eye(ns)], axis=1)])
+            b_qp = jnp.concatenate([-rows[hard_i], -rows[soft_i]])
+            qlo = jnp.concatenate([lo_b - z, jnp.zeros(ns)])
+            qhi = jnp.concatenate([hi_b - z, jnp.full(ns, jnp.inf)])
+            qp = solve_qp_core(P, q, A_qp, b_qp, qlo, qhi)
+            d, eps = qp.z[:n], qp.z[n:]
+            y_h = qp.y[:nh]
+            nu_new = jnp.maximum(nu, 2.0 * jnp.max(y_h, initial=0.0))
+            lin_h = jnp.sum(jnp.maximum(rows[hard_i] + Gr[hard_i] @ d, 0.0))
+            soft_now = jnp.sum(rho * jnp.maximum(rows[soft_i], 0.0))
+            model_now = nu_new * hsum + soft_now
+            model_new = g @ d + 0.5 * d @ H @ d + rho @ eps + nu_new * lin_h
+            dec = jnp.maximum(model_now - model_new, 0.0)
+            m_new = obj + nu_new * hsum
+            resolvable = dec > 1e-12 * (1.0 + jnp.abs(m_new))
+            small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(z)))
+            qp_ok = qp.converged | qp.infeasible
+            stop = (small | ~resolvable) & qp.converged
+            return Step(d, jnp.clip(z + d, lo, hi), dec, resolvable, stop, qp_ok, qp.iterations,
+                        qp.kkt_error, nu_new)
+
+        z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1)
+        s = sqp(evaluate, step, z0, jnp.asarray(1.0), lo, hi, maxiter=self.maxiter, ls_maxiter=20,
+                merit=merit)
+        ok = jnp.all(jnp.isfinite(s.u)) & jnp.isfinite(s.merit)
+        hmax = s.aux[5]
+        scale = 1.0 + jnp.max(jnp.abs(jnp.where(jnp.isfinite(s.aux[2]), s.aux[2], 0.0)))
+        feasible = hmax <= 1e-7 * scale
+        status = RES.select((~ok, RES.NONFINITE), (~feasible, RES.INFEASIBLE), default=s.status)
+        u = fallback(ok, s.u.reshape(prob.u_shape), u_ref, prob.u_min, prob.u_max)
+        return NMPCSolution(**self._common(u, s.aux[3], s.success & feasible & ok, status, ~ok, s.iterations),
                             qp_iterations=s.qp_iterations, projected_gradient=s.kkt)
 
 

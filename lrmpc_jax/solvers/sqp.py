@@ -113,7 +113,7 @@ class _State(NamedTuple):
 
 
 def sqp(evaluate: Callable, step: Callable, u0, carry0, lo, hi, *, maxiter: int, ls_maxiter: int = 20,
-        accept_unresolved: bool = False) -> SQPResult:
+        accept_unresolved: bool = False, merit: Callable = None) -> SQPResult:
     """Run the SQP iteration from ``u0`` (see the module docstring).
 
     Args:
@@ -126,6 +126,10 @@ def sqp(evaluate: Callable, step: Callable, u0, carry0, lo, hi, *, maxiter: int,
         accept_unresolved: accept a full step whose predicted decrease is below
             the rounding level even if the merit did not decrease (the NMPC's
             choice: the Gauss-Newton model is accurate that close).
+        merit: optional ``merit(aux, carry) -> m``: a merit that depends on the
+            subproblem carry (e.g. an l1 penalty parameter the step updates); the
+            current and trial merits are then recomputed with the new carry after
+            each step. ``None``: the merit is ``evaluate``'s first output.
 
     Returns:
         :class:`SQPResult`.
@@ -135,11 +139,14 @@ def sqp(evaluate: Callable, step: Callable, u0, carry0, lo, hi, *, maxiter: int,
 
     def body(s):
         st = step(s.u, s.merit, s.aux, s.carry)
-        m = s.merit
+        m = s.merit if merit is None else merit(s.aux, st.carry)
 
         def trial(alpha):
             u_t = jnp.where(alpha >= 1.0, st.u_full, jnp.clip(s.u + alpha * st.d, lo, hi))
-            return (alpha, u_t) + tuple(evaluate(u_t))
+            m_t, aux_t = evaluate(u_t)
+            if merit is not None:
+                m_t = merit(aux_t, st.carry)
+            return alpha, u_t, m_t, aux_t
 
         def ls_cond(a):
             alpha, _, m_t, _ = a
@@ -158,6 +165,8 @@ def sqp(evaluate: Callable, step: Callable, u0, carry0, lo, hi, *, maxiter: int,
                       s.qp_it + st.qp_iterations, st.kkt, st.stop | ~accept, st.stop, st.qp_ok)
 
     m0, aux0 = evaluate(u0)
+    if merit is not None:
+        m0 = merit(aux0, carry0)
     zero = jnp.asarray(0, jnp.int32)
     s0 = _State(u0, m0, aux0, carry0, zero, zero, jnp.asarray(jnp.inf, dtype), ~jnp.isfinite(m0),
                 jnp.asarray(False), jnp.asarray(True))

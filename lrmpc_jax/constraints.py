@@ -1,0 +1,94 @@
+"""State and output constraints on the predicted trajectory, row by row.
+
+The bounds x_min <= x_{k+j} <= x_max and y_min <= y_{k+j} <= y_max (j = 1..Np,
+the paper's eq. (8)) become, for every stage j and every finite bound of
+``prob.constraint_layout``, one row
+
+    r = side (q - bound) <= 0,      q = x_{k+j, i} or y_{k+j, i}, side = +1 (upper) / -1 (lower),
+
+in stage-major order. A row is *hard* (weight 0) or *soft* (weight rho > 0:
+its violation max(0, r) costs rho per unit, the exact l1 penalty: with rho
+larger than the row's multiplier the soft solution equals the hard one). The
+controllers linearise the rows with the state/output sensitivities,
+r(z + d) ~ r(z) + G_r d.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Rows", "rows", "values", "jacobian", "violations"]
+
+
+class Rows(NamedTuple):
+    """Static description of the constraint rows over the horizon.
+
+    Attributes:
+        pos: [m] int, position of each row's quantity in ``[x_{k+1..k+Np} flat, y flat]``.
+        side: [m] +1 / -1.
+        weight: [m] soft weights (0: hard).
+        hard: [m] bool; soft: [m] bool.
+    """
+
+    pos: np.ndarray
+    side: np.ndarray
+    weight: np.ndarray
+    hard: np.ndarray
+    soft: np.ndarray
+
+    @property
+    def m(self) -> int:
+        return int(self.pos.shape[0])
+
+
+def rows(prob) -> Rows:
+    """The rows of ``prob.constraint_layout`` repeated over the Np stages (static, numpy)."""
+    nx, ny, Np = prob.model.nx, prob.model.ny, prob.Np
+    pos, side, weight = [], [], []
+    for j in range(Np):
+        for kind, i, sd, w in prob.constraint_layout:
+            pos.append(j * nx + i if kind == "x" else Np * nx + j * ny + i)
+            side.append(float(sd))
+            weight.append(float(w))
+    pos, side, weight = np.array(pos, int), np.array(side), np.array(weight)
+    return Rows(pos, side, weight, weight <= 0, weight > 0)
+
+
+def _bounds(prob):
+    """(lo, hi) of every quantity in ``[x flat, y flat]`` (+-inf where unbounded)."""
+    nx, ny, Np = prob.model.nx, prob.model.ny, prob.Np
+    parts_lo, parts_hi = [], []
+    for lo, hi, n in ((prob.x_min, prob.x_max, nx), (prob.y_min, prob.y_max, ny)):
+        if lo is None:
+            parts_lo.append(jnp.full(Np * n, -jnp.inf))
+            parts_hi.append(jnp.full(Np * n, jnp.inf))
+        else:
+            parts_lo.append(jnp.tile(lo, Np))
+            parts_hi.append(jnp.tile(hi, Np))
+    return jnp.concatenate(parts_lo), jnp.concatenate(parts_hi)
+
+
+def values(prob, R: Rows, xs, ys):
+    """r [m]: the row values at the predicted states xs [Np, nx] and outputs ys."""
+    q = jnp.concatenate([xs.reshape(-1), ys.reshape(-1)])
+    lo, hi = _bounds(prob)
+    side = jnp.asarray(R.side)
+    bound = jnp.where(side > 0, hi[R.pos], lo[R.pos])
+    return side * (q[R.pos] - bound)
+
+
+def jacobian(R: Rows, X_u, Y_u):
+    """G_r [m, Np nu] from the state and output sensitivities (flat, stage-major)."""
+    G = jnp.concatenate([X_u, Y_u])
+    return jnp.asarray(R.side)[:, None] * G[R.pos]
+
+
+def violations(R: Rows, r):
+    """(hard violation sum, soft penalty sum rho max(0, r), max hard violation)."""
+    v = jnp.maximum(r, 0.0)
+    hard = jnp.asarray(R.hard)
+    return jnp.sum(jnp.where(hard, v, 0.0)), jnp.sum(jnp.asarray(R.weight) * v), jnp.max(jnp.where(hard, v, 0.0),
+                                                                                        initial=0.0)
