@@ -286,3 +286,21 @@ def test_infeasible_hard_constraints_are_reported_not_nan():
     assert np.all(np.isfinite(u)) and np.all(u >= 0) and np.all(u <= np.array([0.6, 0.5]) + 1e-12)
     # the least-violating input empties tank 1 as fast as possible: q1 = 0 on the first move
     assert u[0, 0] <= 1e-6
+
+
+@pytest.mark.parametrize("kind", ["hard-x", "soft-x"])
+@pytest.mark.parametrize("k", [0, 1, 4])
+def test_constrained_rnmpc_matches_epigraph_reference(kind, k):
+    """Robust constraint satisfaction: the min-max input meets the constraints of every scenario."""
+    prob = make_constrained(kind)
+    x, u_ref, y_ref, u_prev = CON_CASES[k]
+    ctrl = lj.RNMPC(prob, scenarios="vertices")
+    sol = ctrl.solve(x, u_ref, y_ref, u_prev=u_prev)
+    r = ref.solve_minmax(spec_constrained(prob, kind), x, np.asarray(ctrl.scenarios), u_ref, y_ref, u_prev)
+    assert bool(sol.converged), int(sol.status)
+    np.testing.assert_allclose(np.asarray(sol.u), r.u, atol=1e-6)
+    assert abs(float(sol.value) - r.cost) <= 1e-9 * max(1.0, abs(r.cost))
+    if kind == "hard-x":
+        for th in np.asarray(ctrl.scenarios):
+            X, _ = ref.predict(spec_constrained(prob, kind), x, np.asarray(sol.u), th)
+            assert np.all(X <= XMAX + 1e-9)

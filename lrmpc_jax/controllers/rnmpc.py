@@ -60,10 +60,12 @@ from jax import lax
 
 from .. import _checks
 from .. import _results as RES
+from .. import constraints as con
 from ..horizon import input_cost
 from ..integrate import predict
 from ..problem import Problem, growth_extremes
-from ..sensitivity import chain_sensitivities, sample_jacobians
+from ..sensitivity import chain_sensitivities, sample_jacobians, substep_states
+from ..solvers.ineq_qp import solve_qp_core
 from ..solvers.minimax_qp import minimax_qp
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
@@ -229,6 +231,8 @@ class RNMPC(Controller):
         Np = z_ref.shape[0]  # flat length Np nu
         if prob.R is not None:
             u_prev = z_ref[:prob.model.nu] if u_prev is None else jnp.reshape(u_prev, (prob.model.nu,))
+        if prob.constraint_layout:
+            return self._solve_constrained(x, u_ref, y_ref, w, warm, u_prev)
 
         def evaluate(z):
             c = _scenario_costs(prob, x, z, z_ref, y_ref, w, thetas, u_prev)
@@ -304,6 +308,132 @@ class RNMPC(Controller):
         return RNMPCSolution(**self._common(u, F, ok & s.success, status, ~ok, s.iterations), costs=costs,
                              active=jnp.argmax(costs).astype(jnp.int32), active_set=active_set,
                              multipliers=s.carry, qp_iterations=s.qp_iterations, predicted_decrease=s.kkt)
+
+
+    def _solve_constrained(self, x, u_ref, y_ref, w, warm, u_prev):
+        """Minimax SQP with every scenario's linearised state/output rows (robust constraints).
+
+        QP in (d, t, eps_1..eps_ns): min t + 1/2 d'Hd (+ vanishing curvatures on t, eps)
+        s.t. f_i + g_i'd + rho'eps_i <= t, r_h,i + G_h,i d <= 0, r_s,i + G_s,i d - eps_i <= 0,
+        eps_i >= 0 for every scenario i, and the input box (dual active-set QP).
+        Merit: max_i (Pi_i + soft penalty_i) + nu * sum_i hard violation_i.
+        """
+        prob = self.prob
+        V, W = prob.V, prob.W
+        w_ = prob.w if w is None else w
+        lo, hi = prob.u_lo, prob.u_hi
+        thetas = jnp.asarray(self.scenarios, jnp.float64)
+        n_s = thetas.shape[0]
+        z_ref, r_ref = u_ref.reshape(-1), y_ref.reshape(-1)
+        n = z_ref.shape[0]
+        Rw = con.rows(prob)
+        hard_i, soft_i = np.flatnonzero(Rw.hard), np.flatnonzero(Rw.soft)
+        nh, ns = hard_i.size, soft_i.size
+        rho = jnp.asarray(Rw.weight[soft_i])
+        lo_b, hi_b = jnp.broadcast_to(lo, (n,)), jnp.broadcast_to(hi, (n,))
+        tol = self.tol
+
+        def input_part(z):
+            if prob.R is None:
+                e = z - z_ref
+                return e @ V @ e, 2.0 * (V @ e), 2.0 * V
+            return input_cost(prob, z, z_ref, u_prev)
+
+        def one_scenario(z, th):
+            xs, _ = substep_states(prob.model, x, z.reshape(prob.u_shape), w_, th, prob.Td, prob.n_sub)
+            ys = jax.vmap(prob.model.output)(xs)
+            rows = con.values(prob, Rw, xs, ys)
+            hsum, spen, hmax = con.violations(Rw, rows)
+            r = ys.reshape(-1) - r_ref
+            return r @ W @ r + spen, hsum, hmax, rows
+
+        def evaluate(z):
+            ci = input_part(z)[0]
+            c, hsum, hmax, rows = jax.vmap(lambda th: one_scenario(z, th))(thetas)
+            costs = ci + c
+            return jnp.max(costs), (costs, jnp.sum(hsum), jnp.max(hmax), rows)
+
+        def merit(aux, carry):
+            return jnp.max(aux[0]) + carry[1] * aux[1]
+
+        def step(z, m, aux, carry):
+            lam, nu = carry
+            costs, hsum, _, rows = aux
+            ci, gi, Hi = input_part(z)
+
+            def lin(th):
+                Y, xs, A, B, T = sample_jacobians(prob, x, z.reshape(prob.u_shape), w_, th, wrt_theta=False)
+                J, _, Xu, _ = chain_sensitivities(prob, xs, A, B, T, states=True)
+                return Y.reshape(-1), J, con.jacobian(Rw, Xu, J)
+
+            Y, J, Gr = jax.vmap(lin)(thetas)  # [n_s, Np ny], [n_s, Np ny, n], [n_s, m, n]
+            Rr = Y - r_ref
+            WR = Rr @ W
+            soft_now = jnp.sum(rho[None, :] * jnp.maximum(rows[:, soft_i], 0.0), axis=1)
+            f = ci + jnp.sum(WR * Rr, axis=1)  # smooth part of each scenario cost
+            g = gi[None, :] + 2.0 * jnp.einsum("kij,ki->kj", J, WR)
+            Hs = Hi[None] + 2.0 * jnp.einsum("kij,il,klm->kjm", J, W, J)
+            tot = jnp.sum(lam)
+            lamn = jnp.where(tot > 0.5, lam / jnp.where(tot > 0, tot, 1.0),
+                             (jnp.arange(n_s) == jnp.argmax(costs)).astype(z.dtype))
+            H = jnp.einsum("k,kij->ij", lamn, Hs)
+            H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / n * jnp.eye(n)
+            mu = 1e-9 * (1.0 + jnp.trace(H) / n)
+            ne = n_s * ns
+            nv = n + 1 + ne
+            P = jnp.zeros((nv, nv)).at[:n, :n].set(H).at[n:, n:].set(mu * jnp.eye(1 + ne))
+            q = jnp.zeros(nv).at[n].set(1.0)
+            Fm = jnp.max(costs)
+            E = jnp.zeros((n_s, ne))
+            for i in range(n_s):  # scenario i's slacks: columns i*ns .. (i+1)*ns
+                E = E.at[i, i * ns:(i + 1) * ns].set(rho)
+            sc_rows = jnp.concatenate([g, -jnp.ones((n_s, 1)), E], axis=1)
+            sc_b = -(f - Fm)
+            Gh = Gr[:, hard_i, :].reshape(n_s * nh, n)
+            h_rows = jnp.concatenate([Gh, jnp.zeros((n_s * nh, 1 + ne))], axis=1)
+            h_b = -rows[:, hard_i].reshape(-1)
+            Gs = Gr[:, soft_i, :].reshape(ne, n)
+            s_rows = jnp.concatenate([Gs, jnp.zeros((ne, 1)), -jnp.eye(ne)], axis=1)
+            s_b = -rows[:, soft_i].reshape(-1)
+            A_qp = jnp.concatenate([sc_rows, h_rows, s_rows])
+            b_qp = jnp.concatenate([sc_b, h_b, s_b])
+            qlo = jnp.concatenate([lo_b - z, jnp.array([-jnp.inf]), jnp.zeros(ne)])
+            qhi = jnp.concatenate([hi_b - z, jnp.array([jnp.inf]), jnp.full(ne, jnp.inf)])
+            qp = solve_qp_core(P, q, A_qp, b_qp, qlo, qhi)
+            d, t = qp.z[:n], qp.z[n]
+            y_sc, y_h = qp.y[:n_s], qp.y[n_s:n_s + n_s * nh]
+            nu_new = jnp.maximum(nu, 2.0 * jnp.max(y_h, initial=0.0))
+            lin_h = jnp.sum(jnp.maximum(rows[:, hard_i].reshape(-1) + Gh @ d, 0.0))
+            # the model of the merit at d: max_i (f_i + g_i'd + rho'eps_i) ~ Fm + t, plus 1/2 d'Hd
+            model_now = jnp.max(f + soft_now) - Fm + nu_new * hsum
+            model_new = t + 0.5 * d @ H @ d + nu_new * lin_h
+            dec = jnp.maximum(model_now - model_new, 0.0)
+            m_new = jnp.max(costs) + nu_new * hsum
+            resolvable = dec > 1e-12 * (1.0 + jnp.abs(m_new))
+            small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(z)))
+            stop = (small | ~resolvable) & qp.converged
+            lam_new = jnp.where(qp.converged, y_sc, lam)
+            return Step(d, jnp.clip(z + d, lo, hi), dec, resolvable, stop, qp.converged | qp.infeasible,
+                        qp.iterations, qp.kkt_error, (lam_new, nu_new))
+
+        z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1)
+        lam_w = getattr(warm, "multipliers", None)
+        lam0 = jnp.zeros(n_s)
+        if lam_w is not None and jnp.shape(lam_w) == (n_s,):
+            lam0 = jnp.where(jnp.isfinite(lam_w) & (lam_w >= 0), lam_w, 0.0)
+        s = sqp(evaluate, step, z0, (lam0, jnp.asarray(1.0)), lo, hi, maxiter=self.maxiter,
+                ls_maxiter=self.ls_maxiter, merit=merit)
+        costs, _, hmax, rows = s.aux
+        ok = jnp.all(jnp.isfinite(s.u)) & jnp.all(jnp.isfinite(costs))
+        scale = 1.0 + jnp.max(jnp.abs(jnp.where(jnp.isfinite(rows), rows, 0.0)))
+        feasible = hmax <= 1e-7 * scale
+        status = RES.select((~ok, RES.NONFINITE), (~feasible, RES.INFEASIBLE), default=s.status)
+        u = fallback(ok, s.u.reshape(prob.u_shape), u_ref, prob.u_min, prob.u_max)
+        F = jnp.max(costs)
+        active_set = costs >= F - ACTIVE_RTOL * (1.0 + jnp.abs(F))
+        return RNMPCSolution(**self._common(u, F, ok & s.success & feasible, status, ~ok, s.iterations), costs=costs,
+                             active=jnp.argmax(costs).astype(jnp.int32), active_set=active_set,
+                             multipliers=s.carry[0], qp_iterations=s.qp_iterations, predicted_decrease=s.kkt)
 
 
 jax.tree_util.register_dataclass(RNMPC, data_fields=["prob", "scenarios"],
