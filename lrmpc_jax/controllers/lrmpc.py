@@ -28,7 +28,8 @@ import jax.numpy as jnp
 from .. import _results as RES
 from ..horizon import rate_matrices, rate_residual
 from ..problem import Problem
-from ..sensitivity import linearize_core
+from .. import constraints as con
+from ..sensitivity import chain_sensitivities, linearize_core, sample_jacobians
 from ..solvers.rrls import SEARCHES, rrls_core
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
@@ -135,9 +136,37 @@ class LRMPC(Controller):
             gamma = jnp.asarray(1.0 if self.gamma is None else self.gamma)
         return C, gamma
 
+    def tightened_rows(self, x, u_ref, w, gamma):
+        """The robust counterparts of the state/output rows over the uncertainty set.
+
+        With the linearised constrained quantities s ~ s_nom + S_u z + S_theta dtheta
+        (z = u - u_ref), a row side (s - bound) <= 0 holds for every dtheta in the ball
+        ||dtheta|| <= gamma iff side (s_nom - bound) + side S_u z + gamma ||S_theta,row|| <= 0
+        (the ellipsoid: S_theta diag(dtheta_max) in the norm). Returns (G, h) with
+        G z <= h, the prediction's (G_nom, G_theta, G_u) and the static soft mask.
+        """
+        prob = self.prob
+        ys, xs, A, B, T = sample_jacobians(prob, x, u_ref, w)
+        G_u, G_theta, X_u, X_theta = chain_sensitivities(prob, xs, A, B, T, states=True)
+        Rw = con.rows(prob)
+        r_nom = con.values(prob, Rw, xs, ys)
+        side = jnp.asarray(Rw.side)[:, None]
+        S_u = side * jnp.concatenate([X_u, G_u])[Rw.pos]
+        S_th = jnp.concatenate([X_theta, G_theta])[Rw.pos]
+        if self.uncertainty == "ellipsoid":
+            S_th = S_th * prob.dtheta_max[None, :]
+        h = -r_nom - gamma * jnp.linalg.norm(S_th, axis=1)
+        return (S_u, h), (ys, G_theta, G_u), Rw
+
     def solve_core(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
         prob = self.prob
-        G_nom, G_theta, G_u = linearize_core(prob, x, u_ref, w)
+        rows_kw = {}
+        if prob.constraint_layout:
+            C0, gamma0 = self.robust_data(jnp.zeros((1, prob.model.ntheta)))
+            (Gc, hc), (G_nom, G_theta, G_u), Rw = self.tightened_rows(x, u_ref, w, gamma0)
+            rows_kw = dict(G=Gc, h=hc, soft=Rw.soft, rho=jnp.asarray(Rw.weight[Rw.soft]))
+        else:
+            G_nom, G_theta, G_u = linearize_core(prob, x, u_ref, w)
         C, gamma = self.robust_data(G_theta)
         z_ref = u_ref.reshape(-1)
         lo = prob.u_lo - z_ref
@@ -156,7 +185,7 @@ class LRMPC(Controller):
             W = jnp.block([[W, jnp.zeros((W.shape[0], Rb.shape[1]))], [jnp.zeros((Rb.shape[0], W.shape[1])), Rb]])
         z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1) - z_ref if self.warm_qp else None
         r = rrls_core(G_u, b, C, prob.V, W, gamma, lo, hi, z0,
-                      iterations=self.n_iterations, search=self.search, tol=self.tol)
+                      iterations=self.n_iterations, search=self.search, tol=self.tol, **rows_kw)
         ok = jnp.all(jnp.isfinite(r.z)) & jnp.isfinite(r.value)
         u = jnp.clip((z_ref + r.z).reshape(prob.u_shape), prob.u_min, prob.u_max)
         u = fallback(ok, u, u_ref, prob.u_min, prob.u_max)

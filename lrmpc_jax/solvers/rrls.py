@@ -58,7 +58,7 @@ from jax import lax
 from .. import _checks
 from .. import _results as RES
 from .linesearch import GoldenResult, golden_section, grid_search
-from .qp import solve_box_qp_core
+from .qp import QPSolution, solve_box_qp_core
 
 #: relative offset of the bracket's lower end above lambda_min
 HARD_CASE_EPS = 1e-13
@@ -105,6 +105,10 @@ class _Prepared(NamedTuple):
     scale: jax.Array
     const: jax.Array
     gamma2: jax.Array
+    G: Optional[jax.Array] = None  # [mc, n] general rows G z <= h (robustly tightened constraints)
+    h: Optional[jax.Array] = None
+    soft: Optional[np.ndarray] = None  # [mc] bool (static): soft rows, with slacks
+    rho: Optional[jax.Array] = None  # [n_soft] their l1 weights
 
 
 def _prepare(A, b, C, V, W, gamma):
@@ -134,8 +138,56 @@ def _widths(prep, t):
     return jnp.where(prep.keep, d, 1.0), prep.sigma1 + gap
 
 
+def _constrained_qp(prep, lo, hi, d, maxiter):
+    """The lower-level QP with general rows, exact also as d -> 0 (the hard case).
+
+    Each penalty term (R_i z - s_i)^2 / d_i becomes v_i^2 / d_i with the equality
+    R_i z - v_i = s_i (two inequality rows), soft rows get slacks eps >= 0 with
+    linear cost rho'eps (and a vanishing curvature, for the Cholesky factor):
+
+        min 1/2 z'Pz + q'z + 1/2 sum v_i^2/d_i + rho'eps
+        s.t. R z - v = s,  G_h z <= h_h,  G_s z - eps <= h_s,  lo <= z <= hi, eps >= 0,
+
+    solved by the dual active-set method of :mod:`lrmpc_jax.solvers.ineq_qp`. In
+    its scaled coordinates the equality rows tend to R z = s as d -> 0 (their v
+    part is multiplied by sqrt(d)), the limit problem of the hard case. The
+    penalty multipliers mu_i = (R_i z - s_i)/d_i are the equality rows' multipliers.
+    """
+    from .ineq_qp import solve_qp_core
+
+    n, k = prep.P.shape[0], prep.R.shape[0]
+    soft = np.zeros(prep.G.shape[0], bool) if prep.soft is None else prep.soft
+    hard_i, soft_i = np.flatnonzero(~soft), np.flatnonzero(soft)
+    ns = soft_i.size
+    nv = n + k + ns
+    mu_eps = 1e-9 * (1.0 + jnp.trace(prep.P) / n)
+    P = jnp.zeros((nv, nv)).at[:n, :n].set(prep.P).at[n:n + k, n:n + k].set(jnp.diag(1.0 / d))
+    P = P.at[n + k:, n + k:].set(mu_eps * jnp.eye(ns))
+    q = jnp.concatenate([prep.q, jnp.zeros(k), jnp.zeros(ns) if prep.rho is None else prep.rho])
+    eye_k = jnp.eye(k)
+    rows = [jnp.concatenate([prep.R, -eye_k, jnp.zeros((k, ns))], axis=1),
+            jnp.concatenate([-prep.R, eye_k, jnp.zeros((k, ns))], axis=1),
+            jnp.concatenate([prep.G[hard_i], jnp.zeros((hard_i.size, k + ns))], axis=1),
+            jnp.concatenate([prep.G[soft_i], jnp.zeros((ns, k)), -jnp.eye(ns)], axis=1)]
+    A = jnp.concatenate(rows)
+    b = jnp.concatenate([prep.s, -prep.s, prep.h[hard_i], prep.h[soft_i]])
+    qlo = jnp.concatenate([lo, jnp.full(k, -jnp.inf), jnp.zeros(ns)])
+    qhi = jnp.concatenate([hi, jnp.full(k, jnp.inf), jnp.full(ns, jnp.inf)])
+    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=maxiter)
+    mu = sol.y[:k] - sol.y[k:2 * k]
+    z = sol.z[:n]
+    free = ~(sol.active_lo[:n] | sol.active_hi[:n])
+    extra = 0.5 * jnp.sum((prep.R @ z - prep.s) * mu) + (0.0 if prep.rho is None else prep.rho @ sol.z[n + k:])
+    return QPSolution(z, mu, free, sol.iterations, sol.converged, sol.kkt_error, sol.status), extra
+
+
 def _lower_level(prep, lo, hi, t, z0, maxiter):
     d, lam = _widths(prep, t)
+    if prep.G is not None:
+        qp, extra = _constrained_qp(prep, lo, hi, d, maxiter)
+        z = qp.z
+        J = 0.5 * z @ prep.P @ z + prep.q @ z + extra + prep.const + lam * prep.gamma2
+        return qp, J, lam
     qp = solve_box_qp_core(prep.P, prep.q, lo, hi, prep.R, prep.s, d, z0, maxiter=maxiter)
     z = qp.z
     obj = 0.5 * z @ prep.P @ z + prep.q @ z + 0.5 * jnp.sum((prep.R @ z - prep.s) * qp.mu)
@@ -235,7 +287,7 @@ SEARCHES = ("secant", "golden", "grid")
 
 
 def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int] = 40, search: str = "secant",
-              qp_maxiter=None, tol: float = 1e-12) -> RRLSSolution:
+              qp_maxiter=None, tol: float = 1e-12, G=None, h=None, soft=None, rho=None) -> RRLSSolution:
     """Jit/vmap-friendly robust regularised least squares (no input checks).
 
     Args:
@@ -248,6 +300,11 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
             on log(lambda - lambda_min)) or "grid" (parallel: 8 candidates per
             iteration, vmapped).
         tol: relative tolerance of the secant search (on psi and on the bracket).
+        G, h: optional general rows ``G z <= h`` [mc, n], [mc] (e.g. robustly tightened
+            state constraints): the lower-level QP is then solved by
+            :func:`_constrained_qp` (exact in the hard case too).
+        soft: optional static [mc] bool mask of soft rows (``G_i z - eps_i <= h_i``,
+            eps >= 0, cost ``rho'eps``); rho: [n_soft] weights.
 
     Returns:
         :class:`RRLSSolution`.
@@ -259,6 +316,8 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     n = A.shape[1]
     z0 = jnp.clip(jnp.zeros(n, A.dtype) if z0 is None else z0, lo, hi)
     prep = _prepare(A, b, C, V, W, gamma)
+    if G is not None:
+        prep = prep._replace(G=G, h=h, soft=None if soft is None else np.asarray(soft, bool), rho=rho)
     t_lo = jnp.log(HARD_CASE_EPS)
     tiny = jnp.finfo(A.dtype).tiny
 
@@ -342,8 +401,8 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     lam = jnp.where(hard, prep.sigma1, lam)
     at_upper = res.at_upper & ~degenerate
     finite = jnp.all(jnp.isfinite(qp.z)) & jnp.isfinite(J)
-    status = RES.select((~finite, RES.NONFINITE), (~qp.converged, RES.QP_NOT_CONVERGED),
-                        (at_upper, RES.LINESEARCH_FAILED))
+    status = RES.select((~finite, RES.NONFINITE), (qp.status == RES.INFEASIBLE, RES.INFEASIBLE),
+                        (~qp.converged, RES.QP_NOT_CONVERGED), (at_upper, RES.LINESEARCH_FAILED))
     converged = finite & qp.converged & ~at_upper
     n_eval = res.evaluations + 1 + jnp.where(hard, 0, 2)  # lower end; Newton + final QP
     return RRLSSolution(qp.z, lam, J, prep.sigma1, hard, at_upper, converged, n_eval.astype(jnp.int32),
