@@ -45,7 +45,8 @@ class Problem:
             ``+inf`` entries: none); ``None``: no state constraints.
         y_min, y_max: [ny] bounds on the predicted outputs, likewise.
         x_soft, y_soft: [nx] / [ny] exact-penalty weights of soft constraints
-            (0: hard); see the theory page.
+            (0: hard), the same for both bounds of an entry, or [2, nx] / [2, ny]
+            (lower-bound weights, upper-bound weights); see the theory page.
         constraint_layout: the rows of the state/output constraints of one stage
             (static): ``(kind, index, side, weight)`` with kind ``"x"`` or ``"y"``,
             side +1 for an upper and -1 for a lower bound, weight the soft penalty
@@ -254,10 +255,11 @@ def _layout(x_min, x_max, x_soft, y_min, y_max, y_soft):
         if lo is None:
             continue
         lo, hi, soft = (np.asarray(a, np.float64) for a in (lo, hi, soft))
+        soft_lo, soft_hi = (soft[0], soft[1]) if soft.ndim == 2 else (soft, soft)
         for i in range(lo.shape[0]):
-            for side, b in ((1, hi[i]), (-1, lo[i])):
+            for side, b, wt in ((1, hi[i], soft_hi[i]), (-1, lo[i], soft_lo[i])):
                 if np.isfinite(b):
-                    rows.append((kind, i, side, float(soft[i])))
+                    rows.append((kind, i, side, float(wt)))
     return tuple(rows)
 
 
@@ -280,7 +282,13 @@ def _constraint_side(name, lo, hi, soft, n):
             raise ValueError(f"`{nm}` must not contain NaN (use -inf/+inf for no bound), got {a}")
     if np.any(lo > hi):
         raise ValueError(f"`{name}_min` must be <= `{name}_max` elementwise, got {lo} and {hi}")
-    soft = np.zeros(n) if soft is None else np.broadcast_to(np.asarray(soft, np.float64), (n,)).copy()
+    if soft is None:
+        soft = np.zeros(n)
+    else:
+        soft = np.asarray(soft, np.float64)
+        if soft.shape not in ((), (n,), (2, n)):
+            raise ValueError(f"`{name}_soft` must be a scalar, [{n}] or [2, {n}] (lower, upper), got {soft.shape}")
+        soft = np.broadcast_to(soft, (n,)).copy() if soft.ndim == 0 else soft
     if not np.all(np.isfinite(soft)) or np.any(soft < 0):
         raise ValueError(f"`{name}_soft` must be finite penalty weights >= 0 (0: hard), got {soft}")
     return lo, hi, soft

@@ -189,7 +189,7 @@ def cstr_rhs(x, u, w, theta):
         x: [4] scaled state [C_a, C_b, T_R/100, T_K/100].
         u: [2] scaled input [F/100, Q_dot/2000].
         w: [0] (no exogenous input; ignored).
-        theta: [2] [alpha, beta].
+        theta: [2] parameters (alpha, beta).
     """
     del w
     return cstr_rhs_physical(x * _XS, u * _US, theta) / _XS
@@ -205,8 +205,8 @@ CSTR = Model(
     rhs=cstr_rhs,
     output=cstr_output,
     nx=4,
-    # TODO(nu/ny): set ``nu=2`` (u = [F/100, Q_dot/2000]) and ``ny=1`` (y = C_b) here
-    # once Model has the `nu` / `ny` fields (the multi-input generalisation).
+    nu=2,  # u = [F/100, Q_dot/2000]
+    ny=1,  # y = C_b
     nw=0,
     ntheta=2,
     state_names=("C_a", "C_b", "T_R/100", "T_K/100"),
@@ -351,3 +351,64 @@ class CSTRData(NamedTuple):
 
 #: do-mpc's CSTR MPC data (physical units; ``*_scaled`` properties for the model).
 CSTR_DATA = CSTRData()
+
+
+def cstr_steady_input(C_b: float = 0.6, theta=None, data: CSTRData = CSTR_DATA):
+    """A steady state with output C_b: (x_s, u_s) in scaled variables.
+
+    Among the inputs whose equilibrium has the output ``C_b`` (one equation, two
+    inputs) it picks the one closest to the middle of the input box, by
+    ``scipy.optimize`` on the physical right-hand side. Used as the input
+    reference (the LRMPC's linearisation point) of :func:`cstr_problem`.
+    """
+    from scipy.optimize import minimize
+
+    th = np.asarray(CSTR_THETA_NOM if theta is None else theta, np.float64)
+    u_mid = 0.5 * (np.asarray(data.u_min_scaled) + np.asarray(data.u_max_scaled))
+
+    def f(v):
+        x, u = v[:4], v[4:]
+        return np.asarray(cstr_rhs_physical(unscale_x(x), unscale_u(u), th)) / _XS
+
+    cons = [{"type": "eq", "fun": f}, {"type": "eq", "fun": lambda v: v[1] - C_b}]
+    v0 = np.concatenate([data.x0_scaled, u_mid])
+    bounds = [(0.1, 2.0), (0.1, 2.0), (0.5, 1.4), (0.5, 1.4)] + list(zip(data.u_min_scaled, data.u_max_scaled))
+    r = minimize(lambda v: np.sum((v[4:] - u_mid) ** 2), v0, method="SLSQP", bounds=bounds, constraints=cons,
+                 options=dict(ftol=1e-14, maxiter=500))
+    if not r.success or np.max(np.abs(f(r.x))) > 1e-8:
+        raise ValueError(f"no steady state with C_b = {C_b} inside the bounds ({r.message})")
+    return r.x[:4], r.x[4:]
+
+
+def cstr_problem(data: CSTR_DATA.__class__ = CSTR_DATA, **overrides):
+    """The CSTR MPC problem of do-mpc's robust example, in the scaled variables of :data:`CSTR`.
+
+    Np = 20, Ts = 0.005 h (RK4 with ``data.n_sub`` steps per sample), output C_b
+    with weight 1 on every predicted sample (stage + terminal cost), no input
+    tracking term (V = 0), the rate penalties of do-mpc's ``rterm`` on the scaled
+    inputs (R = diag(0.1, 1e-3)), hard bounds C_a, C_b in [0.1, 2], T_R >= 50,
+    T_K in [50, 140] and the soft bound T_R <= 140 (1e2 per K, 1e4 per scaled
+    unit), input bounds F in [5, 100], Q_dot in [-8500, 0], uncertainty box
+    alpha in 1 +- 0.05, beta in 1 +- 0.1. The default references are the constant
+    set-point C_b = 0.6 and the steady input of :func:`cstr_steady_input`. Any
+    field can be overridden by keyword (e.g. ``cstr_problem(Np=10)``).
+    """
+    from ..problem import make_problem
+
+    Np = overrides.get("Np", data.Np)
+    _, u_ss = cstr_steady_input(data.y_ref, data=data)
+
+    def references(prob, steps):
+        n = steps + prob.Np
+        return np.tile(u_ss, (n, 1)), np.full(n, data.y_ref)
+
+    x_min = data.x_min_scaled
+    x_max = np.where(np.isfinite(data.x_soft_max_scaled), data.x_soft_max_scaled, data.x_max_scaled)
+    soft_hi = np.where(np.isfinite(data.x_soft_max_scaled), data.soft_penalty_scaled, 0.0)
+    base = dict(model=CSTR, Np=Np, Ts=data.Ts, Td=data.Td, V=np.zeros((2 * Np, 2 * Np)),
+                W=data.output_weight(Np), u_min=data.u_min_scaled, u_max=data.u_max_scaled,
+                theta_nom=np.asarray(data.theta_nom), dtheta_max=np.asarray(data.dtheta_max), w=np.zeros(0),
+                x0=data.x0_scaled, R=np.diag(data.rate_weight_scaled), x_min=x_min, x_max=x_max,
+                x_soft=np.stack([np.zeros(4), soft_hi]), references=references)
+    base.update(overrides)
+    return make_problem(**base)

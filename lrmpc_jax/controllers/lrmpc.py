@@ -121,7 +121,7 @@ class LRMPC(Controller):
 
     def init_warm(self, u_ref):
         zero = jnp.asarray(0, jnp.int32)
-        nan = jnp.asarray(jnp.nan)
+        nan = jnp.asarray(jnp.nan, jnp.float64)
         return LRMPCSolution(**self._common(warm_from_reference(u_ref), jnp.inf, False, RES.SUCCESSFUL, False, 0),
                              lam=nan, lam_min=nan, hard_case=jnp.asarray(False), final_qp_iterations=zero)
 

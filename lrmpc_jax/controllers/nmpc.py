@@ -130,7 +130,7 @@ class NMPC(Controller):
     def init_warm(self, u_ref):
         zero = jnp.asarray(0, jnp.int32)
         return NMPCSolution(**self._common(warm_from_reference(u_ref), jnp.inf, False, RES.SUCCESSFUL, False, 0),
-                            qp_iterations=zero, projected_gradient=jnp.asarray(jnp.inf))
+                            qp_iterations=zero, projected_gradient=jnp.asarray(jnp.inf, jnp.float64))
 
     def solve_core(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
         return self.solve_at(x, u_ref, y_ref, w, warm, self.prob.theta_nom, u_prev=u_prev)

@@ -214,9 +214,9 @@ class RNMPC(Controller):
         n_s = self.n_scenarios
         zero = jnp.asarray(0, jnp.int32)
         return RNMPCSolution(**self._common(warm_from_reference(u_ref), jnp.inf, False, RES.SUCCESSFUL, False, 0),
-                             costs=jnp.zeros(n_s), active=zero, active_set=jnp.zeros(n_s, bool),
-                             multipliers=jnp.zeros(n_s), qp_iterations=zero,
-                             predicted_decrease=jnp.asarray(jnp.inf))
+                             costs=jnp.zeros(n_s, jnp.float64), active=zero, active_set=jnp.zeros(n_s, bool),
+                             multipliers=jnp.zeros(n_s, jnp.float64), qp_iterations=zero,
+                             predicted_decrease=jnp.asarray(jnp.inf, jnp.float64))
 
     def solve_core(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
         prob = self.prob
@@ -313,10 +313,13 @@ class RNMPC(Controller):
     def _solve_constrained(self, x, u_ref, y_ref, w, warm, u_prev):
         """Minimax SQP with every scenario's linearised state/output rows (robust constraints).
 
-        QP in (d, t, eps_1..eps_ns): min t + 1/2 d'Hd (+ vanishing curvatures on t, eps)
-        s.t. f_i + g_i'd + rho'eps_i <= t, r_h,i + G_h,i d <= 0, r_s,i + G_s,i d - eps_i <= 0,
-        eps_i >= 0 for every scenario i, and the input box (dual active-set QP).
-        Merit: max_i (Pi_i + soft penalty_i) + nu * sum_i hard violation_i.
+        QP in (d, t, eps): min t + rho'eps + 1/2 d'Hd (+ vanishing curvatures on t, eps)
+        s.t. f_i + g_i'd <= t, r_h,i + G_h,i d <= 0, r_s,i + G_s,i d - eps <= 0 for every
+        scenario i, eps >= 0 and the input box (dual active-set QP). One slack per soft
+        row is shared by the scenarios: it covers the worst scenario's violation, whose
+        penalty is counted once (the robust soft constraint). The minimised value is
+        max_i Pi_i + sum_rows rho max_i max(0, r_i).
+        Merit: that value + nu * sum_i hard violation_i.
         """
         prob = self.prob
         V, W = prob.V, prob.W
@@ -343,22 +346,23 @@ class RNMPC(Controller):
             xs, _ = substep_states(prob.model, x, z.reshape(prob.u_shape), w_, th, prob.Td, prob.n_sub)
             ys = jax.vmap(prob.model.output)(xs)
             rows = con.values(prob, Rw, xs, ys)
-            hsum, spen, hmax = con.violations(Rw, rows)
+            hsum, _, hmax = con.violations(Rw, rows)
             r = ys.reshape(-1) - r_ref
-            return r @ W @ r + spen, hsum, hmax, rows
+            return r @ W @ r, hsum, hmax, rows
 
         def evaluate(z):
             ci = input_part(z)[0]
             c, hsum, hmax, rows = jax.vmap(lambda th: one_scenario(z, th))(thetas)
             costs = ci + c
-            return jnp.max(costs), (costs, jnp.sum(hsum), jnp.max(hmax), rows)
+            spen = jnp.sum(rho * jnp.max(jnp.maximum(rows[:, soft_i], 0.0), axis=0, initial=0.0))
+            return jnp.max(costs) + spen, (costs, jnp.sum(hsum), jnp.max(hmax), rows, spen)
 
         def merit(aux, carry):
-            return jnp.max(aux[0]) + carry[1] * aux[1]
+            return jnp.max(aux[0]) + aux[4] + carry[1] * aux[1]
 
         def step(z, m, aux, carry):
             lam, nu = carry
-            costs, hsum, _, rows = aux
+            costs, hsum, _, rows, spen = aux
             ci, gi, Hi = input_part(z)
 
             def lin(th):
@@ -369,8 +373,7 @@ class RNMPC(Controller):
             Y, J, Gr = jax.vmap(lin)(thetas)  # [n_s, Np ny], [n_s, Np ny, n], [n_s, m, n]
             Rr = Y - r_ref
             WR = Rr @ W
-            soft_now = jnp.sum(rho[None, :] * jnp.maximum(rows[:, soft_i], 0.0), axis=1)
-            f = ci + jnp.sum(WR * Rr, axis=1)  # smooth part of each scenario cost
+            f = ci + jnp.sum(WR * Rr, axis=1)  # each scenario's cost
             g = gi[None, :] + 2.0 * jnp.einsum("kij,ki->kj", J, WR)
             Hs = Hi[None] + 2.0 * jnp.einsum("kij,il,klm->kjm", J, W, J)
             tot = jnp.sum(lam)
@@ -379,36 +382,33 @@ class RNMPC(Controller):
             H = jnp.einsum("k,kij->ij", lamn, Hs)
             H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / n * jnp.eye(n)
             mu = 1e-9 * (1.0 + jnp.trace(H) / n)
-            ne = n_s * ns
+            ne = ns
             nv = n + 1 + ne
             P = jnp.zeros((nv, nv)).at[:n, :n].set(H).at[n:, n:].set(mu * jnp.eye(1 + ne))
-            q = jnp.zeros(nv).at[n].set(1.0)
+            q = jnp.concatenate([jnp.zeros(n), jnp.ones(1), rho])
             Fm = jnp.max(costs)
-            E = jnp.zeros((n_s, ne))
-            for i in range(n_s):  # scenario i's slacks: columns i*ns .. (i+1)*ns
-                E = E.at[i, i * ns:(i + 1) * ns].set(rho)
-            sc_rows = jnp.concatenate([g, -jnp.ones((n_s, 1)), E], axis=1)
+            sc_rows = jnp.concatenate([g, -jnp.ones((n_s, 1)), jnp.zeros((n_s, ne))], axis=1)
             sc_b = -(f - Fm)
             Gh = Gr[:, hard_i, :].reshape(n_s * nh, n)
             h_rows = jnp.concatenate([Gh, jnp.zeros((n_s * nh, 1 + ne))], axis=1)
             h_b = -rows[:, hard_i].reshape(-1)
-            Gs = Gr[:, soft_i, :].reshape(ne, n)
-            s_rows = jnp.concatenate([Gs, jnp.zeros((ne, 1)), -jnp.eye(ne)], axis=1)
+            Gs = Gr[:, soft_i, :].reshape(n_s * ns, n)
+            s_rows = jnp.concatenate([Gs, jnp.zeros((n_s * ns, 1)), -jnp.tile(jnp.eye(ns), (n_s, 1))], axis=1)
             s_b = -rows[:, soft_i].reshape(-1)
             A_qp = jnp.concatenate([sc_rows, h_rows, s_rows])
             b_qp = jnp.concatenate([sc_b, h_b, s_b])
             qlo = jnp.concatenate([lo_b - z, jnp.array([-jnp.inf]), jnp.zeros(ne)])
             qhi = jnp.concatenate([hi_b - z, jnp.array([jnp.inf]), jnp.full(ne, jnp.inf)])
             qp = solve_qp_core(P, q, A_qp, b_qp, qlo, qhi)
-            d, t = qp.z[:n], qp.z[n]
+            d, t, eps = qp.z[:n], qp.z[n], qp.z[n + 1:]
             y_sc, y_h = qp.y[:n_s], qp.y[n_s:n_s + n_s * nh]
             nu_new = jnp.maximum(nu, 2.0 * jnp.max(y_h, initial=0.0))
             lin_h = jnp.sum(jnp.maximum(rows[:, hard_i].reshape(-1) + Gh @ d, 0.0))
-            # the model of the merit at d: max_i (f_i + g_i'd + rho'eps_i) ~ Fm + t, plus 1/2 d'Hd
-            model_now = jnp.max(f + soft_now) - Fm + nu_new * hsum
-            model_new = t + 0.5 * d @ H @ d + nu_new * lin_h
+            # the model of the merit at d: Fm + t + rho'eps + 1/2 d'Hd
+            model_now = jnp.max(f) - Fm + spen + nu_new * hsum
+            model_new = t + rho @ eps + 0.5 * d @ H @ d + nu_new * lin_h
             dec = jnp.maximum(model_now - model_new, 0.0)
-            m_new = jnp.max(costs) + nu_new * hsum
+            m_new = jnp.max(costs) + spen + nu_new * hsum
             resolvable = dec > 1e-12 * (1.0 + jnp.abs(m_new))
             small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(z)))
             stop = (small | ~resolvable) & qp.converged
@@ -423,7 +423,7 @@ class RNMPC(Controller):
             lam0 = jnp.where(jnp.isfinite(lam_w) & (lam_w >= 0), lam_w, 0.0)
         s = sqp(evaluate, step, z0, (lam0, jnp.asarray(1.0)), lo, hi, maxiter=self.maxiter,
                 ls_maxiter=self.ls_maxiter, merit=merit)
-        costs, _, hmax, rows = s.aux
+        costs, _, hmax, rows, spen = s.aux
         ok = jnp.all(jnp.isfinite(s.u)) & jnp.all(jnp.isfinite(costs))
         scale = 1.0 + jnp.max(jnp.abs(jnp.where(jnp.isfinite(rows), rows, 0.0)))
         feasible = hmax <= 1e-7 * scale
@@ -431,7 +431,7 @@ class RNMPC(Controller):
         u = fallback(ok, s.u.reshape(prob.u_shape), u_ref, prob.u_min, prob.u_max)
         F = jnp.max(costs)
         active_set = costs >= F - ACTIVE_RTOL * (1.0 + jnp.abs(F))
-        return RNMPCSolution(**self._common(u, F, ok & s.success & feasible, status, ~ok, s.iterations), costs=costs,
+        return RNMPCSolution(**self._common(u, F + spen, ok & s.success & feasible, status, ~ok, s.iterations), costs=costs,
                              active=jnp.argmax(costs).astype(jnp.int32), active_set=active_set,
                              multipliers=s.carry[0], qp_iterations=s.qp_iterations, predicted_decrease=s.kkt)
 
