@@ -1,76 +1,68 @@
-"""Issue 2 speed targets: one NMPC solve, a 144-step NMPC closed loop, compile times (JSON lines).
+"""NMPC speed (issue 2 targets): compile times, one solve per sample, a 144-step closed loop (JSON lines).
 
-Run: python benchmarks/bench_nmpc.py [--repeats N]
+    python benchmarks/bench_nmpc.py [--repeats N] [--smoke]
+
+Lines (public API only: ``lj.NMPC(prob).solve``, ``lj.simulate``):
+
+  compile_nmpc_solve        trace + lower + XLA compile of ``ctrl.solve`` (s; JAX's compile events of
+                            the first call, ``first_call_s`` beside it); target <= 20 s
+  compile_nmpc_closed_loop  the same for the 144-step ``lj.simulate`` closed loop; target <= 20 s
+  nmpc_solve                one ``ctrl.solve`` (warm=None) on each measured state [y_k, Q_k, S_k] and
+                            reference window of the scenario-1 loop (theta_real plant, noise 0.1,
+                            key 0); per state the min of 3 calls; median/min/max/mean across the
+                            states (ms); target median <= 1 ms
+  nmpc_closed_loop_144      the whole ``lj.simulate`` loop, ``--repeats`` calls (s); target <= 0.3 s
+
+``--smoke``: 12 samples, 2 repeats (seconds; the numbers mean nothing).
 """
 
 import argparse
-import json
-import os
-import platform
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import CompileTimer, Emitter, add_smoke, reference_windows, smoke_fields, time_call, timeit
 
 import lrmpc_jax as lj
-from lrmpc_jax.controllers.base import _jit_solve
-from lrmpc_jax.simulate import _simulate_jit
 
 
-def machine():
-    return {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "loadavg": list(os.getloadavg())}
+def main(argv=None):
+    ap = add_smoke(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    ap.add_argument("--repeats", type=int, default=20, help="timed closed loops (default 20)")
+    a = ap.parse_args(argv)
+    steps = 12 if a.smoke else 144
+    repeats = 2 if a.smoke else a.repeats
+    em = Emitter(common=smoke_fields(a))
 
-
-def emit(**kw):
-    print(json.dumps(kw | {"machine": machine()}), flush=True)
-
-
-def timed(f, repeats):
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        ts.append(time.perf_counter() - t0)
-    return np.asarray(ts)
-
-
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--repeats", type=int, default=20)
-    a = ap.parse_args()
     prob = lj.paper_problem()
     ctrl = lj.NMPC(prob)
-    ref = lj.case1_references(prob, 144)
-    th = lj.theta_real(prob)
-    # compile: one solve, one closed loop
-    t0 = time.perf_counter()
-    jax.block_until_ready(_jit_solve.lower(ctrl, prob.x0, ref.u_ref[:5], ref.y_ref[:5], None, None).compile())
-    emit(name="compile_nmpc_solve", controller="NMPC", implementation="jax", n=1, median=time.perf_counter() - t0, unit="s", target="<= 20")
-    key = jax.random.PRNGKey(0)
-    args = (ctrl, prob.x0, ref.u_ref, ref.y_ref, th, key, jnp.asarray(0.1))
-    t0 = time.perf_counter()
-    jax.block_until_ready(_simulate_jit(*args, steps=144, light=None, fallback="nonfinite"))
-    emit(name="compile_nmpc_closed_loop", controller="NMPC", implementation="jax", n=1,
-         median=time.perf_counter() - t0, unit="s", target="<= 20")
+    ref = lj.case1_references(prob, steps)
+    U, Y = reference_windows(ref.u_ref, ref.y_ref, prob.Np, steps)
+    kw = dict(steps=steps, theta_plant=lj.theta_real(prob), key=jax.random.PRNGKey(0), noise_std=0.1)
+
+    # compile: one solve, one closed loop (JAX's compile events of the first calls)
+    with CompileTimer() as ct:
+        first, _ = time_call(ctrl.solve, prob.x0, jnp.asarray(U[0]), jnp.asarray(Y[0]))
+    em.emit("compile_nmpc_solve", [ct.seconds], controller="NMPC", implementation="jax", unit="s",
+            first_call_s=first, target="<= 20")
+    with CompileTimer() as ct:
+        first, tr = time_call(lj.simulate, ctrl, prob.x0, ref.u_ref, ref.y_ref, **kw)
+    em.emit("compile_nmpc_closed_loop", [ct.seconds], controller="NMPC", implementation="jax", unit="s",
+            first_call_s=first, steps=steps, target="<= 20")
+
     # per-sample solves on the states of a real closed loop
-    tr = _simulate_jit(*args, steps=144, light=None, fallback="nonfinite")
-    xs = np.asarray(tr.x[:-1]).copy()
-    xs[:, 0] = np.asarray(tr.y)
-    idx = np.arange(144)[:, None] + np.arange(5)[None, :]
-    U, Y = jnp.asarray(np.asarray(ref.u_ref)[idx]), jnp.asarray(np.asarray(ref.y_ref)[idx])
-    xs = jnp.asarray(xs)
+    xs = np.asarray(tr.x_seen)
     per = []
-    for k in range(144):
-        per.append(np.min(timed(lambda: _jit_solve(ctrl, xs[k], U[k], Y[k], None, None), 3)))
-    per = np.asarray(per)
-    emit(name="nmpc_solve", controller="NMPC", implementation="jax", n=int(per.size), median=float(np.median(per)) * 1e3,
-         min=float(per.min()) * 1e3, max=float(per.max()) * 1e3, mean=float(per.mean()) * 1e3, unit="ms", target="median <= 1",
-         mean_iterations=float(np.mean(np.asarray(tr.info.iterations))))
-    ts = timed(lambda: _simulate_jit(*args, steps=144, light=None, fallback="nonfinite"), a.repeats)
-    emit(name="nmpc_closed_loop_144", controller="NMPC", implementation="jax", n=a.repeats, median=float(np.median(ts)),
-         min=float(ts.min()), max=float(ts.max()), unit="s", target="<= 0.3")
+    for k in range(steps):
+        args = (jnp.asarray(xs[k]), jnp.asarray(U[k]), jnp.asarray(Y[k]))
+        per.append(min(timeit(ctrl.solve, *args, repeats=3, warmup=0)))
+    em.emit("nmpc_solve", [1e3 * v for v in per], controller="NMPC", implementation="jax", unit="ms",
+            target="median <= 1", warm="none", steps=steps,
+            mean_iterations=float(np.mean(np.asarray(tr.info.iterations))))
+
+    ts = timeit(lj.simulate, ctrl, prob.x0, ref.u_ref, ref.y_ref, repeats=repeats, warmup=0, **kw)
+    em.emit("nmpc_closed_loop_144", ts, controller="NMPC", implementation="jax", unit="s", steps=steps,
+            target="<= 0.3")
 
 
 if __name__ == "__main__":

@@ -33,8 +33,13 @@ RK4 rollout (default, any model) or complex step (exact to rounding; needs a
 complex-safe ``f``: no ``abs``/``max``/comparisons on the state); the cost and
 constraint derivatives given the predictions are analytic.
 
+Helpers to score another controller's answer: :func:`predict`, :func:`nmpc_cost`,
+:func:`minmax_cost`, :func:`constraint_violation`.
+
 Work in scaled variables (all O(1)) as with the package: SLSQP is not scale
-invariant. :func:`cstr_rhs_np` / :func:`cstr_rhs_np_scaled` are an independent
+invariant. Cost: with ``vectorized=True`` and complex step, one SLSQP start on
+the CSTR (Np = 5, nu = 2) takes ~0.5 s; a min-max start over 3 scenarios ~3 s.
+:func:`cstr_rhs_np` / :func:`cstr_rhs_np_scaled` are an independent
 numpy transcription of do-mpc's CSTR for tests.
 """
 
@@ -145,6 +150,7 @@ class NMPCSpec:
             ``soft_penalty`` [nx] per unit violation per step through slacks eps >= 0.
         derivative: "central" (finite differences) or "complex" (complex step).
         fd_step: relative central-difference step (default eps^(1/3)).
+        vectorized: ``f`` (and ``output``) accept a trailing batch axis (see ``f``); much faster.
     """
 
     f: Callable
@@ -210,7 +216,7 @@ class NMPCSpec:
         return out
 
     def hard_list(self):
-        """[(which: 'x' or 'y', index, sign, bound)]: sign (bound - v) >= 0 ... see _hard."""
+        """[(which: 'x' or 'y', index, +1 upper / -1 lower, bound)]: the constraint is sign (bound - v) >= 0."""
         out = []
         for which, lo, hi, n in (("x", self.x_min, self.x_max, self.nx), ("y", self.y_min, self.y_max, self.ny)):
             for sign, b in ((1.0, hi), (-1.0, lo)):
@@ -275,6 +281,10 @@ class _Predictor:
         key = u.tobytes()
         if key == self._jkey:
             return self._jval[:2]
+        if self.s.vectorized:
+            # the perturbed rollouts run as one batch at little extra cost, and SLSQP asks
+            # for the gradient at nearly every point it evaluates: get both at once
+            return self.jac(u)[:2]
         if key != self._vkey:
             self._vkey, self._vval = key, self.predict(u)
         return self._vval
@@ -466,12 +476,15 @@ def _default_starts(spec: NMPCSpec, u_prev, u_ref, n_random, seed):
 SLACK_GAMMA = 1.0
 
 
-def _run_starts(scenarios, starts, ftol, maxiter, feas_tol, agree_rtol, minmax):
+def _run_starts(scenarios, starts, ftol, maxiter, feas_tol, agree_rtol, minmax, n_polish=2):
     """SLSQP from every start; variables z = [u, (t), sigma_1, ..., sigma_S].
 
     Slacks are optimised in scaled form sigma = eps * p**SLACK_GAMMA: with raw slacks
     (p = 1e4 next to costs ~1e-2) SLSQP stalled at spurious points and took hundreds of
-    iterations on the min-max problem.
+    iterations on the min-max problem. SLSQP's absolute ``ftol`` is scaled by
+    max(1, J(start)) and, when the cost ends far below that, SLSQP is restarted from its
+    result (up to ``n_polish`` times) with the scale of the current cost. (Dividing the
+    cost by J(start) instead made the steps of SLSQP's initial unit Hessian far too long.)
     """
     s = scenarios[0].s
     nU, S = s.Np * s.nu, len(scenarios)
@@ -479,7 +492,7 @@ def _run_starts(scenarios, starts, ftol, maxiter, feas_tol, agree_rtol, minmax):
     nt = 1 if minmax else 0
     off = [nU + nt + i * ne for i in range(S)]
     nz = nU + nt + S * ne
-    c_eps = 1.0 / np.maximum(scenarios[0].pen, 1e-300) ** SLACK_GAMMA if ne else np.zeros(0)  # eps = c sigma
+    c_eps = np.where(scenarios[0].pen > 0, scenarios[0].pen, 1.0) ** -SLACK_GAMMA  # eps = c_eps sigma
     u_lo, u_hi = np.tile(s.u_min, s.Np), np.tile(s.u_max, s.Np)
 
     def split(z):
@@ -495,8 +508,8 @@ def _run_starts(scenarios, starts, ftol, maxiter, feas_tol, agree_rtol, minmax):
             g[nU] = 1.0
             return g
         u, eps = split(z)
-        g[:nU], ge = scenarios[0].cost_grad(u, eps[0])
-        g[off[0]:off[0] + ne] = ge * c_eps
+        gu, ge = scenarios[0].cost_grad(u, eps[0])
+        g[:nU], g[off[0]:off[0] + ne] = gu, ge * c_eps
         return g
 
     def cons(z):
@@ -536,12 +549,22 @@ def _run_starts(scenarios, starts, ftol, maxiter, feas_tol, agree_rtol, minmax):
     for U0 in starts:
         u0 = np.clip(np.asarray(U0, dtype=np.float64).reshape(-1), u_lo, u_hi)
         sig0 = [sc.min_slack(u0) / np.where(c_eps > 0, c_eps, 1.0) for sc in scenarios]
-        t0 = [np.array([max(sc.exact_cost(u0) for sc in scenarios)])] if minmax else []
-        z0 = np.concatenate([u0] + t0 + sig0)
-        res = minimize(fun, z0, jac=grad, method="SLSQP", bounds=bounds, constraints=constraints,
-                       options={"ftol": ftol, "maxiter": maxiter})
-        u = np.clip(res.x[:nU], u_lo, u_hi)
-        costs = np.array([sc.exact_cost(u) for sc in scenarios])
+        J0 = max(sc.exact_cost(u0) for sc in scenarios)
+        t0 = [np.array([J0])] if minmax else []
+        z = np.concatenate([u0] + t0 + sig0)
+        J_scale = max(1.0, J0)
+        for _ in range(1 + n_polish):
+            # SLSQP's ftol is absolute: make it relative to the cost (rounding of J ~ 65 is
+            # above 1e-14, and SLSQP then ran into its iteration limit)
+            res = minimize(fun, z, jac=grad, method="SLSQP", bounds=bounds, constraints=constraints,
+                           options={"ftol": ftol * J_scale, "maxiter": maxiter})
+            u = np.clip(res.x[:nU], u_lo, u_hi)
+            costs = np.array([sc.exact_cost(u) for sc in scenarios])
+            J = float(costs.max())
+            if J_scale <= 10.0 * max(1.0, J):
+                break
+            # the cost fell far below the start's: polish from here with ftol relative to it
+            z, J_scale = res.x.copy(), max(1.0, J)
         J, viol = float(costs.max()), violation(u)
         runs.append((J, int(res.status), viol, str(res.message)))
         feasible = viol <= feas_tol

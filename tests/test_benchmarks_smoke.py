@@ -50,9 +50,11 @@ def _run(script):
 
 
 @pytest.fixture(scope="module")
-def smoke_runs():
-    order = sorted(SCRIPTS, key=lambda s: (s not in LONGEST_FIRST, LONGEST_FIRST.index(s) if s in LONGEST_FIRST
-                                           else 0, s))
+def smoke_runs(request):
+    selected = {item.callspec.params["script"] for item in request.session.items
+                if item.module is request.module and "script" in getattr(getattr(item, "callspec", None), "params", {})}
+    order = sorted(selected, key=lambda s: (s not in LONGEST_FIRST, LONGEST_FIRST.index(s) if s in LONGEST_FIRST
+                                            else 0, s))
     pool = ThreadPoolExecutor(max_workers=JOBS)
     futures = {s: pool.submit(_run, s) for s in order}
     yield futures

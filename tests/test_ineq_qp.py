@@ -156,7 +156,7 @@ def test_exact_vs_enumeration(kind):
         np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
         obj = objective(inst[0], inst[1], np.asarray(sol.z))
         assert abs(obj - ref[1]) <= 1e-10 * (1 + abs(ref[1]))
-    assert n_feasible >= 4  # >= 30 feasible instances over the 6 kinds
+    assert n_feasible >= 5  # >= 30 feasible instances over the 6 kinds (40 with these seeds)
 
 
 def test_degenerate_special_cases():
@@ -303,6 +303,12 @@ def test_jit_vmap_batch():
         for name in ("active", "active_lo", "active_hi", "iterations", "status", "infeasible"):
             np.testing.assert_array_equal(np.asarray(getattr(sb, name)[i]), np.asarray(getattr(s1, name)))
     assert bool(sb.infeasible[-1]) and np.isfinite(np.asarray(sb.z)).all()
+    # lanes in lock-step (plain vmap of the while_loop, the GPU default) give the same
+    sv = jax.jit(jax.vmap(lambda *a: solve_qp_core(*a, batch_mode="vmap")))(*j(*batch))
+    for name in IneqQPSolution._fields:
+        np.testing.assert_allclose(np.asarray(getattr(sv, name)), np.asarray(getattr(sb, name)), atol=1e-12)
+    with pytest.raises(ValueError, match="batch_mode"):
+        solve_qp_core(*j(*insts[0]), batch_mode="parallel")
 
 
 def test_gradient_vs_finite_differences():
@@ -322,8 +328,9 @@ def test_gradient_vs_finite_differences():
         z = solve_qp_core(P, q_, A, b_, lo_, hi_).z
         return w @ z + 0.5 * z @ z
 
-    grads = jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))(*j(q, b, lo, hi))
-    fj = jax.jit(f)
+    vg = jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2, 3)))  # one compilation for both
+    grads = vg(*j(q, b, lo, hi))[1]
+    fj = lambda *a: vg(*a)[0]
     h = 1e-6
     args = [q, b, lo, hi]
     for k, g in enumerate(grads):
@@ -338,12 +345,20 @@ def test_gradient_vs_finite_differences():
     assert np.abs(np.asarray(grads[1])).max() > 1e-3  # some active row of A contributes
 
 
-def test_maxiter_status():
+def test_status_codes():
     rng = np.random.default_rng(6)
     inst = mpc_qp(rng)
     sol = solve_qp(*inst, maxiter=1)
     assert int(sol.status) == RESULTS.MAX_STEPS_REACHED and not bool(sol.converged)
     assert np.isfinite(np.asarray(sol.z)).all()
+    # under jit there are no checks: NaN inputs and a non-positive-definite P -> NONFINITE, finite z
+    P, q, A, b, lo, hi = random_qp(rng)
+    qn = q.copy()
+    qn[0] = np.nan
+    for args in ((P, qn, A, b, lo, hi), (-P, q, A, b, lo, hi)):
+        s = _exact(*j(*args))
+        assert int(s.status) == RESULTS.NONFINITE and not bool(s.converged)
+        assert np.isfinite(np.asarray(s.z)).all()
 
 
 # ----------------------------------------------------------------------------- ADMM
@@ -396,14 +411,17 @@ def test_admm_mpc_and_warm_start():
 def test_admm_vmap():
     rng = np.random.default_rng(9)
     insts = [random_qp(rng) for _ in range(4)]
-    batch = [np.stack(x) for x in zip(*insts)]
+    P, q, A, b, lo, hi = random_qp(rng)
+    q[0] = np.nan  # a NaN lane: NONFINITE there, the others unaffected
+    batch = [np.stack(x) for x in zip(*insts, (P, q, A, b, lo, hi))]
     sb = jax.jit(jax.vmap(solve_qp_admm_core))(*j(*batch))
-    se = jax.vmap(solve_qp_core)(*j(*batch))
-    np.testing.assert_array_equal(np.asarray(sb.infeasible), np.asarray(se.infeasible))
-    ok = ~np.asarray(se.infeasible)
-    np.testing.assert_allclose(np.asarray(sb.z)[ok], np.asarray(se.z)[ok], atol=1e-8)
-    for i in np.flatnonzero(ok):
-        np.testing.assert_allclose(np.asarray(sb.z[i]), np.asarray(solve_qp_admm(*insts[i]).z), atol=1e-12)
+    assert int(sb.status[-1]) == RESULTS.NONFINITE and np.isfinite(np.asarray(sb.z)).all()
+    for i, inst in enumerate(insts):
+        se = _exact(*j(*inst))
+        assert bool(sb.infeasible[i]) == bool(se.infeasible)
+        if not bool(se.infeasible):
+            np.testing.assert_allclose(np.asarray(sb.z[i]), np.asarray(se.z), atol=1e-8)
+            np.testing.assert_allclose(np.asarray(sb.z[i]), np.asarray(solve_qp_admm(*inst).z), atol=1e-12)
 
 
 def test_admm_vs_jaxopt_boxosqp():

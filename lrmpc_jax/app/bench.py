@@ -58,9 +58,10 @@ Speed-up lines (``implementation: "scipy/jax"``, ``unit: "x"``) give scipy's
 median over JAX's median (``ratio_of_means`` too) and the issue-6 target:
 LRMPC per-sample >= 50x, NMPC and RNMPC >= 20x, 100-run Monte-Carlo >= 500x.
 
-``--smoke`` runs every benchmark at tiny sizes (a couple of states and runs,
-NMPC and LRMPC unless ``--only`` names controllers): a check that the suite works,
-in well under two minutes; its numbers mean nothing.
+``--smoke`` runs every benchmark at tiny sizes (a couple of states and runs;
+unless ``--only`` names controllers, NMPC for the per-controller benchmarks and
+LRMPC, on the NMPC loop's states, for the scaling ones): a check that the suite
+works, in well under a minute of CPU; its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ __all__ = ["BENCHES", "CONTROLLERS", "PAPER_TABLE3", "TARGETS", "main", "markdow
 STEPS = 144
 BENCHES = ("per_sample", "closed_loop", "monte_carlo", "scaling_np", "scaling_ntheta", "scaling_mc")
 CONTROLLERS = ("NMPC", "RNMPC", "LRMPC")
+#: --smoke without controllers named: NMPC for the per-controller benchmarks, LRMPC for the scaling ones
 SMOKE_CONTROLLERS = ("NMPC", "LRMPC")
 
 #: issue 6 targets (scipy / jax).
@@ -207,6 +209,14 @@ class Context:
         """Measured states [y_k, Q_k, S_k] and reference windows of the loop of ``name``: X [144, 3], U, Y [144, Np]."""
         tr, _ = self.loop(name)
         return np.asarray(tr.x_seen), self.windows(self.prob.Np)
+
+    def scaling_states(self):
+        """States for the scaling benchmarks: those of the LRMPC loop (``--smoke``: of a loop already run,
+        which saves compiling the LRMPC loop)."""
+        name = "LRMPC"
+        if self.sizes.mode == "smoke" and name not in self._loops and self._loops:
+            name = next(iter(self._loops))
+        return self.states(name)
 
     def windows(self, Np):
         import lrmpc_jax as lj
@@ -474,7 +484,7 @@ def bench_scaling_np(ctx: Context, em: Emitter, controllers, pbar=None):
     sz = ctx.sizes
     j_states = list(sz.scale_states)
     s_states = j_states[::2]
-    X, _ = ctx.states("LRMPC")
+    X, _ = ctx.scaling_states()
     for Np in sz.nps:
         _status(pbar, f"scaling_np Np={Np}")
         p = lj.paper_problem(Np=Np)
@@ -494,7 +504,7 @@ def bench_scaling_ntheta(ctx: Context, em: Emitter, controllers, pbar=None):
     sz = ctx.sizes
     j_states = list(sz.scale_states)
     s_states = j_states[::2]
-    X, (U, Y) = ctx.states("LRMPC")
+    X, (U, Y) = ctx.scaling_states()
     names = ctx.prob.model.theta_names
     for k in sz.nthetas:
         _status(pbar, f"scaling_ntheta k={k}")
@@ -617,11 +627,13 @@ def run_suite(quick: bool = False, only=None, jsonl: Optional[str] = None, progr
     mode = "smoke" if smoke else ("quick" if quick else "full")
     sizes = Sizes.of(mode)
     benches, ctrls = parse_only(only, SMOKE_CONTROLLERS if smoke else CONTROLLERS)
+    named = parse_only(only, ())[1]  # the controllers --only names
+    per_ctrls = [c for c in ctrls if c == "NMPC"] if (smoke and not named) else ctrls
     ctx = Context(sizes, seed)
     em = Emitter(stream, jsonl, common={"smoke": True} if smoke else None)
     per_ctrl = {"per_sample", "closed_loop", "monte_carlo"}
     fixed = {"scaling_np": len(sizes.nps), "scaling_ntheta": len(sizes.nthetas), "scaling_mc": len(sizes.mc_sizes)}
-    total = sum(len(ctrls) if b in per_ctrl else (fixed[b] if "LRMPC" in ctrls else 0) for b in benches)
+    total = sum(len(per_ctrls) if b in per_ctrl else (fixed[b] if "LRMPC" in ctrls else 0) for b in benches)
     pbar = tqdm(total=total, file=sys.stderr, disable=not progress, unit="task", dynamic_ncols=True)
     t0 = time.perf_counter()
     try:
@@ -635,7 +647,7 @@ def run_suite(quick: bool = False, only=None, jsonl: Optional[str] = None, progr
             if b == "scaling_mc":
                 bench_scaling_mc(ctx, em, ctrls, pbar, chunk_size=mc_chunk)
             else:
-                _FUNCS[b](ctx, em, ctrls, pbar)
+                _FUNCS[b](ctx, em, per_ctrls if b in per_ctrl else ctrls, pbar)
     finally:
         pbar.close()
         em.emit("suite_wall_time", [time.perf_counter() - t0], controller="-", implementation="-", unit="s",
@@ -766,7 +778,8 @@ def build_parser(prog="bench_suite.py"):
     ap = argparse.ArgumentParser(prog=prog, description="lrmpc_jax benchmark suite: JAX against scipy, JSON lines "
                                  "on stdout (see lrmpc_jax/app/bench.py for what each measures)")
     ap.add_argument("--quick", action="store_true", help="fewer repeats, states, runs and sizes (a few minutes)")
-    ap.add_argument("--smoke", action="store_true", help="tiny sizes, NMPC and LRMPC: checks that the suite runs")
+    ap.add_argument("--smoke", action="store_true",
+                    help="tiny sizes (NMPC, and LRMPC for the scaling benchmarks): checks that the suite runs")
     ap.add_argument("--out", default=None, help="also write the JSON lines to this file (FILE.jsonl)")
     ap.add_argument("--md", default=None, help="also write the markdown tables to this file")
     ap.add_argument("--only", action="append", default=None,

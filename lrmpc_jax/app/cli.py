@@ -1,4 +1,4 @@
-"""Command line: ``lrmpc reproduce | montecarlo | tune | bench``."""
+"""Command line: ``lrmpc reproduce | cstr | montecarlo | tune | bench | demo``."""
 
 from __future__ import annotations
 
@@ -43,6 +43,15 @@ def _cmd_reproduce(args):
     with open(f"{args.out}/report.md") as f:
         print(f.read())
     print(f"wrote figures, tables and summary.json to {args.out} in {s['total_wall_time_s']:.1f} s")
+
+
+def _cmd_cstr(args):
+    from .cstr_study import cstr_study
+
+    s = cstr_study(out=args.out, steps=args.steps, progress=not args.no_progress)
+    with open(f"{args.out}/cstr_report.md") as f:
+        print(f.read())
+    print(f"wrote the CSTR tables, figures and cstr_summary.json to {args.out} in {s['total_wall_time_s']:.1f} s")
 
 
 _CTRL_CHOICES = ("nmpc", "lrmpc", "lrmpc-ellipsoid", "rnmpc", "rnmpc-vertices")
@@ -190,6 +199,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_reproduce)
+    c = sub.add_parser("cstr", help="do-mpc's robust CSTR example with NMPC, RNMPC and LRMPC (tables, figures)")
+    c.add_argument("--out", default="results/cstr", help="output folder (default results/cstr)")
+    c.add_argument("--steps", type=int, default=50, help="closed-loop samples (default 50)")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.set_defaults(func=_cmd_cstr)
     b = sub.add_parser("bench", help="benchmark suite: JAX against the scipy baseline (bench.md + bench.jsonl)")
     b.add_argument("--out", default="results", help="output folder for bench.md and bench.jsonl (default ./results)")
     b.add_argument("--quick", action="store_true", help="fewer repeats, states, runs and sizes (a few minutes)")

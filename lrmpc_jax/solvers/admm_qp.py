@@ -13,7 +13,7 @@ one constraint matrix and two-sided bounds::
 Iteration (scaled problem, relaxation alpha, step sizes sigma and rho_i; rho_i
 is ``1e3 rho`` on equality rows l_i = u_i and ``1e-6`` on free rows)::
 
-    (P + sigma I + C^T diag(rho) C) xt = sigma x - q + C^T (rho z - y)   (Cholesky, factored once)
+    (P + sigma I + C^T diag(rho) C) xt = sigma x - q + C^T (rho z - y)   (inverse formed once)
     zt = C xt
     x  <- alpha xt + (1 - alpha) x
     zr  = alpha zt + (1 - alpha) z
@@ -41,11 +41,14 @@ with OSQP's safeguards:
 Results are :class:`~lrmpc_jax.solvers.ineq_qp.IneqQPSolution` (status SUCCESSFUL when
 the residual tolerance was met, MAX_STEPS_REACHED otherwise, INFEASIBLE, NONFINITE).
 Unlike :func:`~lrmpc_jax.solvers.ineq_qp.solve_qp` the result is not meant to be
-differentiated (gradients flow through the iterations but are not implicit).
+differentiated (reverse mode through the ``while_loop`` is unsupported; use the
+exact solver for derivatives). Under ``jax.vmap`` on CPU the lanes run one after
+the other, each to its own iteration count (see ``sequential_vmap``).
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -55,7 +58,7 @@ from jax.scipy.linalg import cho_factor, cho_solve
 
 from .. import _checks
 from .. import _results as R_
-from .ineq_qp import IneqQPSolution, _as_f64, kkt_residual, validate_qp
+from .ineq_qp import IneqQPSolution, _as_f64, kkt_residual, sequential_vmap, validate_qp
 
 _MIN_SCALE, _MAX_SCALE = 1e-4, 1e4
 _RHO_MIN, _RHO_MAX = 1e-6, 1e6
@@ -72,20 +75,20 @@ def _ruiz(P, q, C, l, u, iters):
     D = jnp.ones(n, P.dtype)
     E = jnp.ones(C.shape[0], P.dtype)
     c = jnp.asarray(1.0, P.dtype)
-    Ps, qs, Cs = P, q, C
-    for _ in range(iters):
+
+    def one_pass(_, carry):
+        Ps, qs, Cs, D, E, c = carry
         dcol = jnp.maximum(_ninf(Ps, 0), _ninf(Cs, 0))
         ecol = _ninf(Cs, 1)
-        dt = 1.0 / jnp.sqrt(jnp.clip(dcol, _MIN_SCALE, _MAX_SCALE))
-        et = 1.0 / jnp.sqrt(jnp.clip(ecol, _MIN_SCALE, _MAX_SCALE))
-        dt = jnp.where(dcol > 0, dt, 1.0)
-        et = jnp.where(ecol > 0, et, 1.0)
+        dt = jnp.where(dcol > 0, 1.0 / jnp.sqrt(jnp.clip(dcol, _MIN_SCALE, _MAX_SCALE)), 1.0)
+        et = jnp.where(ecol > 0, 1.0 / jnp.sqrt(jnp.clip(ecol, _MIN_SCALE, _MAX_SCALE)), 1.0)
         Ps = dt[:, None] * Ps * dt[None, :]
         qs = dt * qs
         Cs = et[:, None] * Cs * dt[None, :]
-        D, E = D * dt, E * et
         ct = 1.0 / jnp.clip(jnp.maximum(jnp.mean(_ninf(Ps, 0)), _ninf(qs)), _MIN_SCALE, _MAX_SCALE)
-        Ps, qs, c = ct * Ps, ct * qs, c * ct
+        return ct * Ps, ct * qs, Cs, D * dt, E * et, c * ct
+
+    Ps, qs, Cs, D, E, c = lax.fori_loop(0, iters, one_pass, (P, q, C, D, E, c))
     return Ps, qs, Cs, E * l, E * u, D, E, c
 
 
@@ -94,7 +97,7 @@ class _State(NamedTuple):
     z: jax.Array
     y: jax.Array
     rho: jax.Array
-    chol: jax.Array
+    kinv: jax.Array  # inverse of P + sigma I + C^T diag(rho) C
     it: jax.Array
     converged: jax.Array
     infeasible: jax.Array
@@ -114,24 +117,37 @@ def _polish(P, q, C, l, u, x, z, y, delta=1e-7, refine=5):
         dx = cho_solve(Kd, r1 + Ca.T @ r2 / delta)
         return dx, jnp.where(act, (Ca @ dx - r2) / delta, 0.0)
 
-    xp, yp = solve_reg(-q, v)
-    for _ in range(refine):  # refine on the exact (unregularised) KKT system
-        r1 = -q - P @ xp - Ca.T @ yp
-        r2 = jnp.where(act, v - Ca @ xp, 0.0)
-        dx, dy = solve_reg(r1, r2)
-        xp, yp = xp + dx, yp + dy
+    def refine_step(_, xy):  # iterative refinement on the exact (unregularised) KKT system
+        xp, yp = xy
+        dx, dy = solve_reg(-q - P @ xp - Ca.T @ yp, jnp.where(act, v - Ca @ xp, 0.0))
+        return xp + dx, yp + dy
+
+    xp, yp = lax.fori_loop(0, refine, refine_step, solve_reg(-q, v))
     return xp, yp, lo_act, hi_act
 
 
 def solve_qp_admm_core(P, q, A, b, lo, hi, x0=None, y0=None, *, rho: float = 0.1, sigma: float = 1e-6,
                        alpha: float = 1.6, eps_abs: float = 1e-6, eps_rel: float = 1e-6, eps_pinf: float = 1e-7,
                        maxiter: int = 4000, check_every: int = 25, adaptive_rho: bool = True, polish: bool = True,
-                       scaling: int = 10):
+                       scaling: int = 10, batch_mode: str = "auto"):
     """Jit/vmap-friendly :func:`solve_qp_admm` (no input checks); see the module docstring.
 
     ``x0`` [n] and ``y0`` [m + n] (multipliers of the rows [A; I], OSQP sign convention:
-    > 0 on upper, < 0 on lower bounds) warm-start the iteration.
+    > 0 on upper, < 0 on lower bounds) warm-start the iteration (default: zeros).
+    ``batch_mode``: how ``jax.vmap`` batches the solver, see
+    :func:`lrmpc_jax.solvers.ineq_qp.sequential_vmap` (default: lanes in sequence on CPU,
+    so that each lane stops at its own iteration count).
     """
+    n, m = P.shape[0], A.shape[0]
+    x0 = jnp.zeros(n, P.dtype) if x0 is None else x0
+    y0 = jnp.zeros(m + n, P.dtype) if y0 is None else y0
+    impl = partial(_admm, rho=rho, sigma=sigma, alpha=alpha, eps_abs=eps_abs, eps_rel=eps_rel, eps_pinf=eps_pinf,
+                   maxiter=maxiter, check_every=check_every, adaptive_rho=adaptive_rho, polish=polish, scaling=scaling)
+    return sequential_vmap(impl, batch_mode)(P, q, A, b, lo, hi, x0, y0)
+
+
+def _admm(P, q, A, b, lo, hi, x0, y0, *, rho, sigma, alpha, eps_abs, eps_rel, eps_pinf, maxiter, check_every,
+          adaptive_rho, polish, scaling):
     n = P.shape[0]
     m = A.shape[0]
     dtype = P.dtype
@@ -147,9 +163,10 @@ def solve_qp_admm_core(P, q, A, b, lo, hi, x0=None, y0=None, *, rho: float = 0.1
     def rho_vec(r):
         return jnp.where(free, _RHO_MIN, jnp.where(eq, _RHO_EQ * r, r))
 
-    def factor(r):
+    def factor(r):  # the inverse of the (SPD, well-conditioned) ADMM matrix: one matvec per iteration
         rv = rho_vec(r)
-        return jnp.linalg.cholesky(Ps + sigma * eye + C.T @ (rv[:, None] * C))
+        L = jnp.linalg.cholesky(Ps + sigma * eye + C.T @ (rv[:, None] * C))
+        return cho_solve((L, True), eye)
 
     Dinv, Einv = 1.0 / D, 1.0 / E
 
@@ -162,23 +179,22 @@ def solve_qp_admm_core(P, q, A, b, lo, hi, x0=None, y0=None, *, rho: float = 0.1
         return r_prim, r_dual, max_prim, max_dual
 
     def admm_step(carry, _):
-        x, z, y, rv, L = carry
-        rhs = sigma * x - qs + C.T @ (rv * z - y)
-        xt = cho_solve((L, True), rhs)
+        x, z, y, rv, Kinv = carry
+        xt = Kinv @ (sigma * x - qs + C.T @ (rv * z - y))
         zt = C @ xt
         x = alpha * xt + (1.0 - alpha) * x
         zr = alpha * zt + (1.0 - alpha) * z
         z_new = jnp.clip(zr + y / rv, l, u)
         y_new = y + rv * (zr - z_new)
-        return (x, z_new, y_new, rv, L), None
+        return (x, z_new, y_new, rv, Kinv), None
 
     def cond(st):
         return (~st.converged) & (~st.infeasible) & (st.it < maxiter)
 
     def body(st):
         rv = rho_vec(st.rho)
-        (x, z, y_prev, _, _), _ = lax.scan(admm_step, (st.x, st.z, st.y, rv, st.chol), None, length=check_every - 1)
-        (x, z, y, _, _), _ = admm_step((x, z, y_prev, rv, st.chol), None)
+        (x, z, y_prev, _, _), _ = lax.scan(admm_step, (st.x, st.z, st.y, rv, st.kinv), None, length=check_every - 1)
+        (x, z, y, _, _), _ = admm_step((x, z, y_prev, rv, st.kinv), None)
         r_prim, r_dual, max_prim, max_dual = residuals(x, z, y)
         converged = (r_prim <= eps_abs + eps_rel * max_prim) & (r_dual <= eps_abs + eps_rel * max_dual)
         # primal infeasibility certificate (dy projected on the polar of the recession cone of [l, u])
@@ -188,19 +204,19 @@ def solve_qp_admm_core(P, q, A, b, lo, hi, x0=None, y0=None, *, rho: float = 0.1
         support = jnp.sum(jnp.where(dy > 0, jnp.where(ufin, u, 0.0) * dy, jnp.where(lfin, l, 0.0) * dy))
         infeasible = (ndy > 0) & (_ninf(Dinv * (C.T @ dy)) <= eps_pinf * ndy) & (support < -eps_pinf * ndy)
         infeasible = infeasible & ~converged
-        rho, chol = st.rho, st.chol
+        rho, kinv = st.rho, st.kinv
         if adaptive_rho:
             ratio = jnp.sqrt((r_prim / (max_prim + 1e-30)) / (r_dual / (max_dual + 1e-30) + 1e-30))
             rho_new = jnp.clip(st.rho * ratio, _RHO_MIN, _RHO_MAX)
             rho_new = jnp.where(jnp.isfinite(rho_new), rho_new, st.rho)
             change = (rho_new > 5.0 * st.rho) | (rho_new < 0.2 * st.rho)
             rho = jnp.where(change, rho_new, st.rho)
-            chol = lax.cond(change, factor, lambda _: st.chol, rho)
-        return _State(x, z, y, rho, chol, st.it + check_every, converged, infeasible)
+            kinv = lax.cond(change, factor, lambda _: st.kinv, rho)
+        return _State(x, z, y, rho, kinv, st.it + check_every, converged, infeasible)
 
     rho0 = jnp.asarray(rho, dtype)
-    xs0 = jnp.zeros(n, dtype) if x0 is None else Dinv * x0
-    ys0 = jnp.zeros(m + n, dtype) if y0 is None else c * Einv * y0
+    xs0 = Dinv * x0
+    ys0 = c * Einv * y0
     zs0 = jnp.clip(C @ xs0, l, u)
     i32 = jnp.int32
     st0 = _State(xs0, zs0, ys0, rho0, factor(rho0), jnp.asarray(0, i32), jnp.asarray(False), jnp.asarray(False))
@@ -239,7 +255,7 @@ def solve_qp_admm_core(P, q, A, b, lo, hi, x0=None, y0=None, *, rho: float = 0.1
 
 
 _STATIC = ("rho", "sigma", "alpha", "eps_abs", "eps_rel", "eps_pinf", "maxiter", "check_every", "adaptive_rho",
-           "polish", "scaling")
+           "polish", "scaling", "batch_mode")
 _solve_admm_jit = jax.jit(solve_qp_admm_core, static_argnames=_STATIC)
 
 
@@ -279,8 +295,12 @@ def solve_qp_admm(P, q, A=None, b=None, lo=None, hi=None, x0=None, y0=None, *, r
             raise ValueError(f"`alpha` must be in (0, 2), got {alpha}")
         if int(check_every) < 1:
             raise ValueError(f"`check_every` must be >= 1, got {check_every}")
-    f = lambda a: None if a is None else jnp.asarray(a, jnp.float64)
-    return _solve_admm_jit(*_as_f64(P, q, A, b, lo, hi), f(x0), f(y0), rho=rho, sigma=sigma, alpha=alpha,
+    P, q, A, b, lo, hi = _as_f64(P, q, A, b, lo, hi)
+    n, m = P.shape[0], A.shape[0]
+    # zeros = the cold start: one compiled program for warm and cold starts
+    x0 = jnp.zeros(n) if x0 is None else jnp.asarray(x0, jnp.float64)
+    y0 = jnp.zeros(m + n) if y0 is None else jnp.asarray(y0, jnp.float64)
+    return _solve_admm_jit(P, q, A, b, lo, hi, x0, y0, rho=rho, sigma=sigma, alpha=alpha,
                            eps_abs=eps_abs, eps_rel=eps_rel, eps_pinf=eps_pinf, maxiter=maxiter,
                            check_every=check_every, adaptive_rho=adaptive_rho, polish=polish, scaling=scaling)
 

@@ -35,12 +35,14 @@ The dual objective increases strictly on every step with t > 0, so (in exact
 arithmetic) the method is finite. Linearly dependent (redundant, duplicated)
 rows and lo == hi bounds are handled by the dependency test of step 4: a row
 whose normal lies in the span of the active ones is never added alongside them.
-The QR factorisation is recomputed from scratch each iteration (n x n, one
-LAPACK call): simpler and more accurate than the classical Givens updates, and
-cheap for n <= ~60.
+The factorisation N_S = Q [R; 0] of the active normals is updated, not
+recomputed: adding a row is one Householder reflection of Q's trailing columns
+(O(n^2), vectorised); dropping one re-triangularises the shifted (Hessenberg) R
+by one n x n QR factorisation, Q <- Q Q~ (Goldfarb & Idnani's J = L^-T Q).
 
 The loop is a ``lax.while_loop`` over fixed-size arrays (an ordered list of at
-most n active rows), so the solver is jittable and vmappable. The returned ``z``
+most n active rows), so the solver is jittable and vmappable; on CPU a ``vmap``
+runs the lanes' loops one after the other (see :func:`sequential_vmap`). The returned ``z``
 and multipliers are recomputed by one differentiable KKT solve on the final
 active set::
 
@@ -63,7 +65,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
+from jax import custom_batching, lax
 from jax.scipy.linalg import lu_factor, lu_solve, solve_triangular
 
 from .. import _checks
@@ -146,6 +148,8 @@ class _State(NamedTuple):
     k: jax.Array  # number of active rows
     p: jax.Array  # row being added (-1: none)
     up: jax.Array  # its partial multiplier
+    Q: jax.Array  # [n, n] orthogonal, N_S = Q[:, :k] R[:k, :k] (N_S: active normals in w coordinates)
+    R: jax.Array  # [n, n] upper triangular, columns >= k zero
     it: jax.Array
     done: jax.Array
     infeasible: jax.Array
@@ -166,10 +170,53 @@ def _kkt_active(P, q, C, d, act, k):
     return sol[:n], jnp.where(slot, sol[n:], 0.0)
 
 
-def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12):
+class _Search(NamedTuple):
+    act: jax.Array
+    k: jax.Array
+    it: jax.Array
+    done: jax.Array
+    infeasible: jax.Array
+    z_last: jax.Array
+    chol_ok: jax.Array
+
+
+def sequential_vmap(fun, batch_mode: str = "auto"):
+    """``fun`` (positional array arguments) whose ``jax.vmap`` runs the lanes one after the other.
+
+    A ``lax.while_loop`` under ``vmap`` runs every lane until the slowest one has
+    finished, and a ``lax.cond`` inside becomes a ``select`` that evaluates both
+    branches. For iterative solvers on CPU, running the lanes in sequence
+    (``lax.map``) is then faster: each lane does its own iterations and branches.
+    ``batch_mode``: ``"map"`` (sequential lanes), ``"vmap"`` (plain batching, lanes
+    in lock-step: the better choice on GPU) or ``"auto"`` (``"map"`` when the default
+    backend is CPU). Only for functions that need no derivatives (call them on
+    ``stop_gradient`` values).
+    """
+    if batch_mode not in ("auto", "map", "vmap"):
+        raise ValueError(f"`batch_mode` must be 'auto', 'map' or 'vmap', got {batch_mode!r}")
+    if batch_mode == "vmap":
+        return fun
+    f = custom_batching.custom_vmap(fun)
+
+    @f.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        if batch_mode == "map" or jax.default_backend() == "cpu":
+            full = tuple(a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, bt in zip(args, in_batched))
+            out = lax.map(lambda xs: f(*xs), full)
+        else:
+            out = jax.vmap(fun, in_axes=tuple(0 if bt else None for bt in in_batched))(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return f
+
+
+def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12,
+                  batch_mode: str = "auto"):
     """Jit/vmap-friendly :func:`solve_qp` (no input checks); see the module docstring.
 
     ``A`` may have zero rows (box-only QP). ``maxiter`` defaults to ``3 (m + 2n) + 20``.
+    ``batch_mode`` says how ``jax.vmap`` batches the active-set loop (see
+    :func:`sequential_vmap`; default: lanes in sequence on CPU, in lock-step elsewhere).
     """
     n = P.shape[0]
     m = A.shape[0]
@@ -179,98 +226,121 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     sg = lax.stop_gradient
     Ps, qs, As, bs, los, his = (sg(x) for x in (P, q, A, b, lo, hi))
 
-    C, d = stack_constraints(As, bs, los, his)
-    L = jnp.linalg.cholesky(Ps)
-    Ch = solve_triangular(L, C.T, lower=True).T  # [M, n] rows L^-1 c_i
-    qh = solve_triangular(L, qs, lower=True)
-    nrm = jnp.linalg.norm(Ch, axis=1)
-    nrm_safe = jnp.where(nrm > 0, nrm, 1.0)
-    dabs = jnp.where(jnp.isfinite(d), jnp.abs(d), jnp.inf)
-    eps = jnp.finfo(dtype).eps
-    dep_tol = 1e-11
-    ar = jnp.arange(n)
+    def search(Ps, qs, As, bs, los, his):  # the active-set loop (no derivatives needed)
+        C, d = stack_constraints(As, bs, los, his)
+        L = jnp.linalg.cholesky(Ps)
+        Ch = solve_triangular(L, C.T, lower=True).T  # [M, n] rows L^-1 c_i
+        qh = solve_triangular(L, qs, lower=True)
+        nrm = jnp.linalg.norm(Ch, axis=1)
+        nrm_safe = jnp.where(nrm > 0, nrm, 1.0)
+        dabs = jnp.where(jnp.isfinite(d), jnp.abs(d), jnp.inf)
+        eps = jnp.finfo(dtype).eps
+        dep_tol = 1e-11
+        ar = jnp.arange(n)
 
-    def cond(st):
-        return (~st.done) & (st.it < maxiter)
+        def cond(st):
+            return (~st.done) & (st.it < maxiter)
 
-    def body(st):
-        slot = ar < st.k
-        is_act = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
-        # 1. choose the row to add (or continue with the one in progress)
-        s = Ch @ st.w - d
-        thr = tol * (nrm * (1.0 + jnp.linalg.norm(st.w)) + dabs)
-        viol = (s > thr) & ~is_act
-        score = jnp.where(viol, s / nrm_safe, -jnp.inf)
-        p_new = jnp.argmax(score).astype(st.p.dtype)
-        need_new = st.p < 0
-        finished = need_new & ~jnp.any(viol)
-        p = jnp.where(need_new, p_new, st.p)
-        up = jnp.where(need_new, 0.0, st.up)
-        # 2. directions from the QR factorisation of the active normals
-        cp = Ch[p]
-        Nh = jnp.where(slot[None, :], Ch[jnp.where(slot, st.act, 0)].T, 0.0)
-        Q, Rm = jnp.linalg.qr(Nh)
-        dv = Q.T @ cp
-        d2 = jnp.where(slot, 0.0, dv)
-        dw = -(Q @ d2)
-        Rs = jnp.where(slot[:, None] & slot[None, :], Rm, 0.0) + jnp.diag(jnp.where(slot, 0.0, 1.0))
-        dr = -jnp.where(slot, solve_triangular(Rs, jnp.where(slot, dv, 0.0), lower=False), 0.0)
-        nz = d2 @ d2
-        dependent = jnp.sqrt(nz) <= dep_tol * nrm[p]
-        # 3. step lengths
-        t2 = jnp.where(dependent, jnp.inf, s[p] / jnp.where(dependent, 1.0, nz))
-        rtol = 100.0 * eps * (1.0 + jnp.max(jnp.abs(dr)))
-        block = slot & (dr < -rtol)
-        ratios = jnp.where(block, st.u / jnp.where(block, -dr, 1.0), jnp.inf)
-        l = jnp.argmin(ratios).astype(st.p.dtype)
-        t1 = ratios[l]
-        infeasible = (~finished) & dependent & ~jnp.isfinite(t1)
-        full = t2 <= t1
-        t = jnp.minimum(t1, t2)
-        t = jnp.where(finished | infeasible, 0.0, t)
-        # 4. take the step, then add p or drop l
-        w = st.w + jnp.where(dependent, 0.0, t) * dw
-        u = jnp.maximum(st.u + t * dr, 0.0) * slot
-        up = up + t
-        # add
-        kk = jnp.minimum(st.k, n - 1)
-        act_add = st.act.at[kk].set(p)
-        u_add = u.at[kk].set(up)
-        # drop (shift the slots after l one to the left)
-        src = jnp.where(ar >= l, ar + 1, ar)
-        act_drop = jnp.where(src < n, st.act[jnp.minimum(src, n - 1)], -1)
-        u_drop = jnp.where(src < n, u[jnp.minimum(src, n - 1)], 0.0)
-        moving = ~(finished | infeasible)
-        add = moving & full
-        drop = moving & ~full
-        act = jnp.where(add, act_add, jnp.where(drop, act_drop, st.act))
-        u = jnp.where(add, u_add, jnp.where(drop, u_drop, u))
-        k = st.k + add.astype(st.k.dtype) - drop.astype(st.k.dtype)
-        p_next = jnp.where(add | ~moving, -1, p)
-        up_next = jnp.where(add | ~moving, 0.0, up)
-        return _State(w, act, u, k, p_next, up_next, st.it + moving.astype(st.it.dtype), finished | infeasible,
-                      infeasible)
+        def body(st):
+            slot = ar < st.k
+            is_act = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
+            # 1. choose the row to add (or continue with the one in progress)
+            s = Ch @ st.w - d
+            thr = tol * (nrm * (1.0 + jnp.linalg.norm(st.w)) + dabs)
+            viol = (s > thr) & ~is_act
+            score = jnp.where(viol, s / nrm_safe, -jnp.inf)
+            p_new = jnp.argmax(score).astype(st.p.dtype)
+            need_new = st.p < 0
+            finished = need_new & ~jnp.any(viol)
+            p = jnp.where(need_new, p_new, st.p)
+            up = jnp.where(need_new, 0.0, st.up)
+            # 2. directions from the QR factorisation of the active normals
+            cp = Ch[p]
+            Q, Rm = st.Q, st.R
+            dv = Q.T @ cp
+            d2 = jnp.where(slot, 0.0, dv)
+            dw = -(Q @ d2)
+            Rs = jnp.where(slot[:, None] & slot[None, :], Rm, 0.0) + jnp.diag(jnp.where(slot, 0.0, 1.0))
+            dr = -jnp.where(slot, solve_triangular(Rs, jnp.where(slot, dv, 0.0), lower=False), 0.0)
+            nz = d2 @ d2
+            dependent = jnp.sqrt(nz) <= dep_tol * nrm[p]
+            # 3. step lengths
+            t2 = jnp.where(dependent, jnp.inf, s[p] / jnp.where(dependent, 1.0, nz))
+            rtol = 100.0 * eps * (1.0 + jnp.max(jnp.abs(dr)))
+            block = slot & (dr < -rtol)
+            ratios = jnp.where(block, st.u / jnp.where(block, -dr, 1.0), jnp.inf)
+            l = jnp.argmin(ratios).astype(st.p.dtype)
+            t1 = ratios[l]
+            infeasible = (~finished) & dependent & ~jnp.isfinite(t1)
+            full = t2 <= t1
+            t = jnp.minimum(t1, t2)
+            t = jnp.where(finished | infeasible, 0.0, t)
+            # 4. take the step, then add p or drop l
+            w = st.w + jnp.where(dependent, 0.0, t) * dw
+            u = jnp.maximum(st.u + t * dr, 0.0) * slot
+            up = up + t
+            # add
+            kk = jnp.minimum(st.k, n - 1)
+            act_add = st.act.at[kk].set(p)
+            u_add = u.at[kk].set(up)
+            # drop (shift the slots after l one to the left)
+            src = jnp.where(ar >= l, ar + 1, ar)
+            act_drop = jnp.where(src < n, st.act[jnp.minimum(src, n - 1)], -1)
+            u_drop = jnp.where(src < n, u[jnp.minimum(src, n - 1)], 0.0)
+            moving = ~(finished | infeasible)
+            add = moving & full
+            drop = moving & ~full
+            act = jnp.where(add, act_add, jnp.where(drop, act_drop, st.act))
+            u = jnp.where(add, u_add, jnp.where(drop, u_drop, u))
+            k = st.k + add.astype(st.k.dtype) - drop.astype(st.k.dtype)
+            # update the factorisation. add: one Householder reflection zeroes dv[k+1:]
+            x = d2
+            xn = jnp.sqrt(nz)
+            alpha = -jnp.where(x[kk] >= 0, 1.0, -1.0) * xn
+            v = x - alpha * (ar == kk)
+            vv = jnp.where(add, v @ v, 1.0)
+            Q_add = Q - (2.0 / vv) * jnp.outer(Q @ v, v)
+            R_add = Rm.at[:, kk].set(jnp.where(ar < kk, dv, jnp.where(ar == kk, alpha, 0.0)))
 
-    i32 = jnp.int32
-    st0 = _State(-qh, -jnp.ones(n, i32), jnp.zeros(n, dtype), jnp.asarray(0, i32), jnp.asarray(-1, i32),
-                 jnp.asarray(0.0, dtype), jnp.asarray(0, i32), jnp.asarray(False), jnp.asarray(False))
-    st = lax.while_loop(cond, body, st0)
+            # drop: remove column l of R (upper Hessenberg after the shift), re-triangularise by QR
+            def redo(_):
+                Rsh = jnp.where((src < n)[None, :], Rm[:, jnp.minimum(src, n - 1)], 0.0)
+                Qt, Rt = jnp.linalg.qr(Rsh)
+                return Q @ Qt, jnp.triu(Rt)
+
+            Q_drop, R_drop = lax.cond(drop, redo, lambda _: (Q, Rm), None)
+            Q = jnp.where(add, Q_add, Q_drop)
+            Rm = jnp.where(add, R_add, R_drop)
+            p_next = jnp.where(add | ~moving, -1, p)
+            up_next = jnp.where(add | ~moving, 0.0, up)
+            return _State(w, act, u, k, p_next, up_next, Q, Rm, st.it + moving.astype(st.it.dtype), finished | infeasible,
+                          infeasible)
+
+        i32 = jnp.int32
+        st0 = _State(-qh, -jnp.ones(n, i32), jnp.zeros(n, dtype), jnp.asarray(0, i32), jnp.asarray(-1, i32),
+                     jnp.asarray(0.0, dtype), jnp.eye(n, dtype=dtype), jnp.zeros((n, n), dtype), jnp.asarray(0, i32),
+                     jnp.asarray(False), jnp.asarray(False))
+        st = lax.while_loop(cond, body, st0)
+        z_last = jnp.clip(solve_triangular(L.T, st.w, lower=False), los, his)
+        z_last = jnp.where(jnp.isfinite(z_last), z_last, jnp.clip(jnp.zeros(n, dtype), los, his))
+        return _Search(st.act, st.k, st.it, st.done, st.infeasible, z_last, jnp.all(jnp.isfinite(L)))
+
+    st = sequential_vmap(search, batch_mode)(Ps, qs, As, bs, los, his)
 
     # Final differentiable KKT solve on the active set (implicit differentiation).
     Cd, dd = stack_constraints(A, b, lo, hi)
     z, uS = _kkt_active(P, q, Cd, dd, st.act, st.k)
-    slot = ar < st.k
+    slot = jnp.arange(n) < st.k
     uM = jnp.zeros(M, dtype).at[jnp.where(slot, st.act, M)].add(uS, mode="drop")
     actM = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
     act_hi, act_lo = actM[m:m + n], actM[m + n:]
     z = jnp.where(act_hi, hi, jnp.where(act_lo, lo, jnp.clip(z, lo, hi)))
     y, y_hi, y_lo = (jnp.maximum(v, 0.0) for v in (uM[:m], uM[m:m + n], uM[m + n:]))
 
-    finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(uM))
-    z_last = jnp.clip(solve_triangular(L.T, st.w, lower=False), los, his)
-    z_last = jnp.where(jnp.isfinite(z_last), z_last, jnp.clip(jnp.zeros(n, dtype), los, his))
+    # a failed Cholesky factorisation (P not positive definite, or NaN inputs) is reported as NONFINITE
+    finite = jnp.all(jnp.isfinite(z)) & jnp.all(jnp.isfinite(uM)) & st.chol_ok
     bad = st.infeasible | ~finite
-    z = jnp.where(bad, sg(z_last), z)
+    z = jnp.where(bad, st.z_last, z)
     y, y_lo, y_hi = (jnp.where(bad, jnp.zeros_like(v), v) for v in (y, y_lo, y_hi))
     kkt = kkt_residual(Ps, qs, As, bs, los, his, sg(z), sg(y), sg(y_lo), sg(y_hi))
     converged = st.done & ~st.infeasible & finite
@@ -278,7 +348,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     return IneqQPSolution(z, y, y_lo, y_hi, actM[:m], act_lo, act_hi, st.it, converged, st.infeasible, kkt, status)
 
 
-_solve_qp_jit = jax.jit(solve_qp_core, static_argnames=("maxiter", "tol"))
+_solve_qp_jit = jax.jit(solve_qp_core, static_argnames=("maxiter", "tol", "batch_mode"))
 
 
 def validate_qp(P, q, A, b, lo, hi):
