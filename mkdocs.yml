@@ -77,15 +77,18 @@ nav:
   - Theory: theory.md
   - How-to:
       - Your own model: how-to/own-model.md
+      - Several inputs and outputs, with state constraints: how-to/constraints.md
       - Monte-Carlo studies: how-to/monte-carlo.md
       - Tuning V and W by gradient: how-to/tuning.md
       - Offset-free tracking (integral action): how-to/integral-action.md
       - Soft sensor (EKF): how-to/ekf.md
   - Results: results.md
+  - CSTR case study: cstr.md
   - Notebooks:
       - Reproducing the paper: notebooks/01_reproduce_paper.ipynb
       - Vectorised Monte-Carlo: notebooks/02_monte_carlo.ipynb
       - Tuning by gradient: notebooks/03_tuning.ipynb
+      - The CSTR with constraints: notebooks/04_cstr.ipynb
   - API reference:
       - api/index.md
       - Model and problem: api/model-problem.md

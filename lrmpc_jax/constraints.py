@@ -20,7 +20,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Rows", "rows", "values", "jacobian", "violations"]
+__all__ = ["Rows", "rows", "values", "jacobian", "violations", "with_rate_rows", "rate_values", "rate_jacobian"]
 
 
 class Rows(NamedTuple):
@@ -92,3 +92,29 @@ def violations(R: Rows, r):
     hard = jnp.asarray(R.hard)
     return jnp.sum(jnp.where(hard, v, 0.0)), jnp.sum(jnp.asarray(R.weight) * v), jnp.max(jnp.where(hard, v, 0.0),
                                                                                         initial=0.0)
+
+
+def with_rate_rows(prob, R: Rows) -> Rows:
+    """``R`` followed by the 2 Np nu hard rows of the input-rate bounds (when the problem has them)."""
+    if prob.du_max is None:
+        return R
+    k = 2 * prob.Np * prob.model.nu
+    return Rows(np.concatenate([R.pos, np.full(k, -1)]), np.concatenate([R.side, np.ones(k)]),
+                np.concatenate([R.weight, np.zeros(k)]), np.concatenate([R.hard, np.ones(k, bool)]),
+                np.concatenate([R.soft, np.zeros(k, bool)]))
+
+
+def rate_values(prob, z, u_prev):
+    """The input-rate rows at the flat inputs z: [D z - c - du_max; du_min - (D z - c)] <= 0."""
+    from .horizon import rate_residual
+
+    d = rate_residual(prob, z, u_prev)
+    Np = prob.Np
+    return jnp.concatenate([d - jnp.tile(prob.du_max, Np), jnp.tile(prob.du_min, Np) - d])
+
+
+def rate_jacobian(prob):
+    """[D; -D]: the rows' Jacobian in z."""
+    Np, nu = prob.Np, prob.model.nu
+    D = np.eye(Np * nu) - np.eye(Np * nu, k=-nu)
+    return jnp.asarray(np.concatenate([D, -D]))

@@ -39,7 +39,8 @@ def rate_matrices(prob):
 
 def rate_residual(prob, z, u_prev):
     """D z - c: the input moves (u_{k+j} - u_{k+j-1}) stacked, u_{k-1} = ``u_prev``."""
-    D, _ = rate_matrices(prob)
+    Np, nu = prob.Np, prob.model.nu
+    D = jnp.asarray(np.eye(Np * nu) - np.eye(Np * nu, k=-nu))
     c = jnp.zeros(z.shape[0], z.dtype).at[:prob.model.nu].set(jnp.reshape(u_prev, (-1,)))
     return D @ z - c
 

@@ -32,11 +32,11 @@ def step_sample(rhs: Callable, x, u, w, theta, Td: float, n_sub: int, *, t0=0.0,
     Args:
         rhs: model right-hand side ``rhs(x, u, w, theta)``.
         x: [nx] state at the start of the sample.
-        u: scalar input held over the sample.
+        u: the input held over the sample (a scalar for one input, else [nu]).
         w: [nw] exogenous inputs (constant over the sample unless ``light`` is given).
         theta: [ntheta] parameters.
         Td: RK4 step; n_sub: number of steps.
-        t0: start time (days), only used with ``light``.
+        t0: start time (the model's time unit), only used with ``light``.
         light: optional ``light(t) -> I``; if given, ``w[-1]`` is replaced by the
             light at each RK4 stage time (the plant's time-varying light).
     """
@@ -63,7 +63,7 @@ def rollout(model, x, u_seq, w, theta, Td: float, n_sub: int):
     """States and outputs over a horizon.
 
     Args:
-        x: [nx] initial state; u_seq: [Np] inputs.
+        x: [nx] initial state; u_seq: [Np] (one input) or [Np, nu] inputs.
 
     Returns:
         (xs [Np, nx], ys [Np]): the states x_{k+1..k+Np} and outputs y_{k+1..k+Np}.

@@ -47,6 +47,8 @@ class Problem:
         x_soft, y_soft: [nx] / [ny] exact-penalty weights of soft constraints
             (0: hard), the same for both bounds of an entry, or [2, nx] / [2, ny]
             (lower-bound weights, upper-bound weights); see the theory page.
+        du_min, du_max: optional [nu] bounds on the input moves u_{k+j} - u_{k+j-1}
+            (hard; u_{k-1} = ``u_prev``); ``None``: none.
         constraint_layout: the rows of the state/output constraints of one stage
             (static): ``(kind, index, side, weight)`` with kind ``"x"`` or ``"y"``,
             side +1 for an upper and -1 for a lower bound, weight the soft penalty
@@ -77,6 +79,8 @@ class Problem:
     y_max: Any = None
     x_soft: Any = None
     y_soft: Any = None
+    du_min: Any = None
+    du_max: Any = None
     constraint_layout: tuple = ()
 
     # ------------------------------------------------------------------ derived
@@ -122,6 +126,15 @@ class Problem:
         return self.x_min is not None or self.y_min is not None
 
     @property
+    def has_rate_bounds(self) -> bool:
+        return self.du_max is not None
+
+    @property
+    def constrained(self) -> bool:
+        """State/output constraints or input-rate bounds: the controllers' constrained path."""
+        return bool(self.constraint_layout) or self.du_max is not None
+
+    @property
     def theta_lo(self):
         return self.theta_nom - self.dtheta_max
 
@@ -150,7 +163,7 @@ class Problem:
 jax.tree_util.register_dataclass(
     Problem,
     data_fields=["V", "W", "u_min", "u_max", "theta_nom", "dtheta_max", "w", "x0", "R", "x_min", "x_max", "y_min",
-                 "y_max", "x_soft", "y_soft"],
+                 "y_max", "x_soft", "y_soft", "du_min", "du_max"],
     meta_fields=["model", "Np", "Ts", "Td", "references", "constraint_layout"],
 )
 
@@ -177,6 +190,8 @@ def make_problem(
     y_max=None,
     x_soft=None,
     y_soft=None,
+    du_min=None,
+    du_max=None,
     constraint_layout=None,
 ) -> Problem:
     """Build and validate a :class:`Problem` (raises ``ValueError`` naming the field).
@@ -205,10 +220,12 @@ def make_problem(
     if nu > 1 and _checks.is_concrete(u_min, u_max):
         u_min = np.broadcast_to(np.asarray(u_min, np.float64), (nu,)) if np.ndim(u_min) == 0 else u_min
         u_max = np.broadcast_to(np.asarray(u_max, np.float64), (nu,)) if np.ndim(u_max) == 0 else u_max
+    du_min, du_max = _rate_bounds(du_min, du_max, nu)
     x_min, x_max, x_soft = _constraint_side("x", x_min, x_max, x_soft, nx)
     y_min, y_max, y_soft = _constraint_side("y", y_min, y_max, y_soft, ny)
     arrays = dict(V=V, W=W, u_min=u_min, u_max=u_max, theta_nom=theta_nom, dtheta_max=dtheta_max, w=w, x0=x0, R=R,
-                  x_min=x_min, x_max=x_max, y_min=y_min, y_max=y_max, x_soft=x_soft, y_soft=y_soft)
+                  x_min=x_min, x_max=x_max, y_min=y_min, y_max=y_max, x_soft=x_soft, y_soft=y_soft,
+                  du_min=du_min, du_max=du_max)
     if _checks.is_concrete(arrays):
         _checks.check_array("V", V, (Np * nu, Np * nu))
         _checks.check_array("W", W, (Np * ny, Np * ny))
@@ -261,6 +278,26 @@ def _layout(x_min, x_max, x_soft, y_min, y_max, y_soft):
                 if np.isfinite(b):
                     rows.append((kind, i, side, float(wt)))
     return tuple(rows)
+
+
+def _rate_bounds(lo, hi, nu):
+    """Normalise the input-rate bounds to [nu] arrays (or Nones)."""
+    if lo is None and hi is None:
+        return None, None
+    if not _checks.is_concrete(lo, hi):
+        return (jnp.full(nu, -jnp.inf) if lo is None else lo), (jnp.full(nu, jnp.inf) if hi is None else hi)
+    out = []
+    for nm, a, fill in (("du_min", lo, -np.inf), ("du_max", hi, np.inf)):
+        a = np.full(nu, fill) if a is None else np.asarray(a, np.float64)
+        a = np.broadcast_to(a, (nu,)).copy() if a.ndim == 0 else a
+        if a.shape != (nu,):
+            raise ValueError(f"`{nm}` must be a scalar or have shape ({nu},), got {a.shape}")
+        if np.isnan(a).any():
+            raise ValueError(f"`{nm}` must not contain NaN (use -inf/+inf for no bound), got {a}")
+        out.append(a)
+    if np.any(out[0] > out[1]):
+        raise ValueError(f"`du_min` must be <= `du_max` elementwise, got {out[0]} and {out[1]}")
+    return out[0], out[1]
 
 
 def _constraint_side(name, lo, hi, soft, n):

@@ -45,7 +45,7 @@ class Trajectory(NamedTuple):
     """Closed-loop trajectory (add a leading run axis under vmap/Monte-Carlo).
 
     Attributes:
-        t: [steps+1] sample times (days).
+        t: [steps+1] sample times (the model's time unit).
         x: [steps+1, nx] plant states.
         u: [steps] applied inputs.
         y: [steps] measured outputs (noisy).

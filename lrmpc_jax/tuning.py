@@ -101,7 +101,7 @@ def closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_ref, y_ref, *, steps: 
 
 
 def _check_differentiable(ctrl):
-    if getattr(ctrl.prob, "constraint_layout", ()):
+    if ctrl.prob.constrained:
         raise ValueError("`ctrl`: gradients through state/output constraints are not implemented; tune the "
                          "weights on the problem without them (or with soft constraints removed)")
     if not getattr(type(ctrl), "differentiable", False):

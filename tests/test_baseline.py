@@ -80,7 +80,7 @@ def test_baseline_imports_no_jax():
     mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     mods |= {(n.module or "").split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 0}
     relative = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level > 0]
-    assert mods <= {"__future__", "dataclasses", "itertools", "time", "typing", "numpy", "scipy"}, mods
+    assert mods <= {"__future__", "collections", "dataclasses", "itertools", "time", "typing", "numpy", "scipy"}, mods
     assert not relative, relative
 
 

@@ -238,7 +238,7 @@ def spec_constrained(prob, kind):
 
 
 CON_CASES = [(np.array([0.9, 1.0]), np.tile([0.35, 0.23], (NP, 1)), np.tile(yr, (NP, 1)), np.array([0.3, 0.2]))
-             for yr in ([1.5, 1.6], [1.3, 1.0], [0.9, 1.4], [1.0, 1.0], [2.0, 2.0])]
+             for yr in ([1.5, 1.6], [1.3, 1.0], [0.9, 1.4], [1.0, 1.0], [2.0, 2.0], [1.2, 0.6], [0.5, 1.3])]
 
 
 @pytest.mark.parametrize("kind", ["hard-x", "soft-x", "hard-y"])
@@ -276,11 +276,13 @@ def test_soft_equals_hard_when_penalty_is_large():
         np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), atol=1e-7)
 
 
-def test_infeasible_hard_constraints_are_reported_not_nan():
+@pytest.mark.parametrize("R", [None, np.diag([0.5, 0.3])])
+def test_infeasible_hard_constraints_are_reported_not_nan(R):
     """h1 <= 0.3 from h1 = 0.9 cannot be met within one sample with q1 >= 0: INFEASIBLE,
-    a finite input inside the box, never NaN."""
-    prob = make(x_max=[0.3, 5.0])
-    sol = lj.NMPC(prob).solve(np.array([0.9, 1.0]), np.tile([0.35, 0.23], (NP, 1)), np.tile([1.0, 1.0], (NP, 1)))
+    a finite input inside the box, never NaN, and the least-violating first move."""
+    prob = make(x_max=[0.3, 5.0], R=R)
+    sol = lj.NMPC(prob).solve(np.array([0.9, 1.0]), np.tile([0.35, 0.23], (NP, 1)), np.tile([1.0, 1.0], (NP, 1)),
+                              u_prev=np.array([0.35, 0.23]))
     assert int(sol.status) == lj.RESULTS.INFEASIBLE and not bool(sol.converged)
     u = np.asarray(sol.u)
     assert np.all(np.isfinite(u)) and np.all(u >= 0) and np.all(u <= np.array([0.6, 0.5]) + 1e-12)
@@ -361,3 +363,90 @@ def test_constrained_rnmpc_matches_epigraph_reference(kind, k):
         for th in np.asarray(ctrl.scenarios):
             X, _ = ref.predict(spec_constrained(prob, kind), x, np.asarray(sol.u), th)
             assert np.all(X <= XMAX + 1e-9)
+
+
+# ---------------------------------------------------------------- input-rate bounds
+
+DU = np.array([0.05, 0.04])
+
+
+def _slsqp_rate_bounded(prob, x, u_ref, y_ref, u_prev):
+    """min_U J(U) s.t. |u_j - u_{j-1}| <= DU (u_{-1} = u_prev) and the box: SLSQP, central-difference
+    cost gradient on the reference predictor, the rate rows as exact linear constraints."""
+    from scipy.optimize import minimize
+
+    sp = spec(prob, R=[0.5, 0.3])
+    n = 2 * NP
+    D = np.eye(n) - np.eye(n, k=-2)
+    c = np.concatenate([u_prev, np.zeros(n - 2)])
+    du = np.tile(DU, NP)
+
+    def J(z):
+        return ref.nmpc_cost(sp, x, z.reshape(NP, 2), np.asarray(prob.theta_nom), u_ref, y_ref, u_prev)
+
+    def dJ(z, h=1e-6):
+        return np.array([(J(z + h * e) - J(z - h * e)) / (2 * h) for e in np.eye(n)])
+
+    cons = [{"type": "ineq", "fun": lambda z: du - (D @ z - c), "jac": lambda z: -D},
+            {"type": "ineq", "fun": lambda z: du + (D @ z - c), "jac": lambda z: D}]
+    z0 = np.tile(u_prev, NP)
+    r = minimize(J, z0, jac=dJ, method="SLSQP", bounds=list(zip(np.tile([0.0, 0.0], NP), np.tile([0.6, 0.5], NP))),
+                 constraints=cons, options=dict(ftol=1e-15, maxiter=500))
+    return r.x.reshape(NP, 2), J(r.x)
+
+
+@pytest.mark.parametrize("k", [0, 2, 4])
+def test_rate_bounds_nmpc_matches_slsqp(k):
+    prob = make(R=np.diag([0.5, 0.3]), du_min=-DU, du_max=DU)
+    x, u_ref, y_ref, u_prev = CASES[k]
+    sol = lj.NMPC(prob).solve(x, u_ref, y_ref, u_prev=u_prev)
+    U, cost = _slsqp_rate_bounded(prob, x, u_ref, y_ref, u_prev)
+    assert bool(sol.converged), int(sol.status)
+    np.testing.assert_allclose(np.asarray(sol.u), U, atol=1e-6)
+    assert abs(float(sol.value) - cost) <= 1e-9 * max(1.0, cost)
+    moves = np.diff(np.vstack([u_prev, np.asarray(sol.u)]), axis=0)
+    assert np.all(np.abs(moves) <= DU + 1e-10)
+    free = lj.NMPC(make(R=np.diag([0.5, 0.3]))).solve(x, u_ref, y_ref, u_prev=u_prev)
+    assert np.any(np.abs(np.diff(np.vstack([u_prev, np.asarray(free.u)]), axis=0)) > DU + 1e-6)  # active
+
+
+@pytest.mark.parametrize("make_ctrl", [lambda p: lj.RNMPC(p, scenarios="vertices"), lj.LRMPC])
+def test_rate_bounds_hold_for_rnmpc_and_lrmpc(make_ctrl):
+    prob = make(R=np.diag([0.5, 0.3]), du_min=-DU, du_max=DU, x_max=[3.0, 3.0])
+    x, u_ref, y_ref, u_prev = CASES[0]
+    sol = make_ctrl(prob).solve(x, u_ref, y_ref, u_prev=u_prev)
+    assert bool(sol.converged), int(sol.status)
+    moves = np.diff(np.vstack([u_prev, np.asarray(sol.u)]), axis=0)
+    assert np.all(np.abs(moves) <= DU + 1e-10)
+
+
+def test_lrmpc_rate_bounds_zero_radius_is_the_nominal_qp():
+    from scipy.optimize import minimize
+
+    prob = make(R=np.diag([0.5, 0.3]), du_min=-DU, du_max=DU)
+    x, u_ref, y_ref, u_prev = CASES[2]
+    sol = lj.LRMPC(prob, gamma=0.0).solve(x, u_ref, y_ref, u_prev=u_prev)
+    G_nom, _, G_u = (np.asarray(a) for a in lj.linearize(prob, x, u_ref))
+    D, Rb = (np.asarray(a) for a in horizon.rate_matrices(prob))
+    z_ref = u_ref.reshape(-1)
+    c = np.concatenate([u_prev, np.zeros(2 * NP - 2)])
+
+    def F(z):
+        r = G_u @ z - (y_ref - G_nom).reshape(-1)
+        d = D @ (z_ref + z) - c
+        return z @ np.asarray(V) @ z + r @ np.asarray(W) @ r + d @ Rb @ d
+
+    du = np.tile(DU, NP)
+    cons = [{"type": "ineq", "fun": lambda z: du - (D @ (z_ref + z) - c)},
+            {"type": "ineq", "fun": lambda z: du + (D @ (z_ref + z) - c)}]
+    bounds = list(zip(np.tile([0.0, 0.0], NP) - z_ref, np.tile([0.6, 0.5], NP) - z_ref))
+    r = minimize(F, np.zeros(2 * NP), method="SLSQP", bounds=bounds, constraints=cons,
+                 options=dict(ftol=1e-15, maxiter=500))
+    np.testing.assert_allclose(np.asarray(sol.u).reshape(-1) - z_ref, r.x, atol=1e-6)
+
+
+def test_bad_rate_bounds_name_the_argument():
+    for kw, name in ((dict(du_min=[0.1, 0.1], du_max=[0.0, 0.0]), "du_min"), (dict(du_max=[np.nan, 1.0]), "du_max"),
+                     (dict(du_max=[1.0, 1.0, 1.0]), "du_max")):
+        with pytest.raises(ValueError, match=f"`{name}`"):
+            make(**kw)

@@ -24,11 +24,12 @@ from typing import ClassVar, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _results as RES
+from .. import constraints as con
 from ..horizon import rate_matrices, rate_residual
 from ..problem import Problem
-from .. import constraints as con
 from ..sensitivity import chain_sensitivities, linearize_core, sample_jacobians
 from ..solvers.rrls import SEARCHES, rrls_core
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
@@ -158,13 +159,25 @@ class LRMPC(Controller):
         h = -r_nom - gamma * jnp.linalg.norm(S_th, axis=1)
         return (S_u, h), (ys, G_theta, G_u), Rw
 
+    def rate_rows(self, u_ref, u_prev):
+        """The input-rate bounds as rows G z <= h in z = u - u_ref (no uncertainty)."""
+        prob = self.prob
+        z_ref = u_ref.reshape(-1)
+        return con.rate_jacobian(prob), -con.rate_values(prob, z_ref, u_prev)
+
     def solve_core(self, x, u_ref, y_ref, w=None, warm=None, u_prev=None):
         prob = self.prob
         rows_kw = {}
-        if prob.constraint_layout:
+        if prob.constrained:
             C0, gamma0 = self.robust_data(jnp.zeros((1, prob.model.ntheta)))
             (Gc, hc), (G_nom, G_theta, G_u), Rw = self.tightened_rows(x, u_ref, w, gamma0)
-            rows_kw = dict(G=Gc, h=hc, soft=Rw.soft, rho=jnp.asarray(Rw.weight[Rw.soft]))
+            soft = Rw.soft
+            if prob.du_max is not None:
+                up = u_ref.reshape(-1)[:prob.model.nu] if u_prev is None else jnp.reshape(u_prev, (prob.model.nu,))
+                Gd, hd = self.rate_rows(u_ref, up)
+                Gc, hc = jnp.concatenate([Gc, Gd]), jnp.concatenate([hc, hd])
+                soft = np.concatenate([soft, np.zeros(Gd.shape[0], bool)])
+            rows_kw = dict(G=Gc, h=hc, soft=soft, rho=jnp.asarray(Rw.weight[Rw.soft]))
         else:
             G_nom, G_theta, G_u = linearize_core(prob, x, u_ref, w)
         C, gamma = self.robust_data(G_theta)

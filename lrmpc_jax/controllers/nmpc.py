@@ -25,6 +25,7 @@ from ..horizon import input_cost
 from ..integrate import predict
 from ..problem import Problem
 from ..sensitivity import chain_sensitivities, jacobians_along, substep_states
+from ..solvers.admm_qp import solve_qp_admm_core
 from ..solvers.implicit import implicit_box_argmin
 from ..solvers.ineq_qp import solve_qp_core
 from ..solvers.qp import solve_box_qp_core
@@ -101,6 +102,11 @@ def gauss_newton_step(model, lo, hi, tol):
     return step
 
 
+#: QP solvers of the constrained SQP step (``qp=`` option): the exact dual active-set method
+#: (default: exact and faster on these sizes, see benchmarks/bench_qp.py) or OSQP-style ADMM
+_QP_SOLVERS = {"exact": solve_qp_core, "admm": solve_qp_admm_core}
+
+
 @dataclasses.dataclass(frozen=True)
 class NMPC(Controller):
     """Nominal NMPC at theta_nom (paper (79)).
@@ -109,6 +115,9 @@ class NMPC(Controller):
         prob: the :class:`~lrmpc_jax.problem.Problem`.
         maxiter: Gauss-Newton iteration limit.
         tol: relative tolerance on the step and on the projected gradient.
+        qp: the QP solver of the constrained step (problems with state/output
+            constraints): ``"exact"`` (dual active set, default) or ``"admm"``
+            (OSQP-style, polished); unconstrained problems always use the exact box QP.
 
     Examples:
         >>> import lrmpc_jax as lj, jax.numpy as jnp
@@ -121,11 +130,14 @@ class NMPC(Controller):
     prob: Problem
     maxiter: int = 30
     tol: float = 1e-10
+    qp: str = "exact"
 
     differentiable: ClassVar[bool] = True
 
     def __post_init__(self):
         check_options(self)
+        if self.qp not in _QP_SOLVERS:
+            raise ValueError(f"`qp` must be one of {tuple(_QP_SOLVERS)}, got {self.qp!r}")
 
     def init_warm(self, u_ref):
         zero = jnp.asarray(0, jnp.int32)
@@ -148,7 +160,7 @@ class NMPC(Controller):
         # theorem at the solution (lrmpc_jax.solvers.implicit), so the closed loop is
         # differentiable end to end.
         sol = self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
-        if prob.constraint_layout:
+        if prob.constrained:
             return sol  # constrained: no implicit gradients (the active constraints would enter)
         n = prob.Np * prob.model.nu
         lo = jnp.broadcast_to(prob.u_lo, (n,))
@@ -157,7 +169,7 @@ class NMPC(Controller):
         return sol._replace(u=jnp.where(sol.fallback, sol.u, z.reshape(prob.u_shape)))
 
     def _solve_nograd(self, prob, x, u_ref, y_ref, w, theta, u_prev, *, warm):
-        if prob.constraint_layout:
+        if prob.constrained:
             return self._solve_constrained(prob, x, u_ref, y_ref, w, theta, u_prev, warm=warm)
         V, W = prob.V, prob.W
         w = prob.w if w is None else w
@@ -212,10 +224,13 @@ class NMPC(Controller):
         lo, hi = prob.u_lo, prob.u_hi
         z_ref, r_ref = u_ref.reshape(-1), y_ref.reshape(-1)
         n = z_ref.shape[0]
-        Rw = con.rows(prob)
+        Rs = con.rows(prob)  # state/output rows
+        Rw = con.with_rate_rows(prob, Rs)  # ... followed by the input-rate rows
         hard_i, soft_i = np.flatnonzero(Rw.hard), np.flatnonzero(Rw.soft)
         nh, ns = hard_i.size, soft_i.size
         rho = jnp.asarray(Rw.weight[soft_i])
+        if prob.du_max is not None:
+            u_prev = z_ref[:prob.model.nu] if u_prev is None else jnp.reshape(u_prev, (prob.model.nu,))
         lo_b = jnp.broadcast_to(lo, (n,))
         hi_b = jnp.broadcast_to(hi, (n,))
         tol = self.tol
@@ -225,7 +240,9 @@ class NMPC(Controller):
             ys = jax.vmap(prob.model.output)(xs)
             r = ys.reshape(-1) - r_ref
             c_in = input_cost(prob, z, z_ref, u_prev)[0] if prob.R is not None else (z - z_ref) @ V @ (z - z_ref)
-            rows = con.values(prob, Rw, xs, ys)
+            rows = con.values(prob, Rs, xs, ys)
+            if prob.du_max is not None:
+                rows = jnp.concatenate([rows, con.rate_values(prob, z, u_prev)])
             hsum, spen, hmax = con.violations(Rw, rows)
             cost = c_in + r @ W @ r
             return cost + spen, (xs, xsub, rows, cost + spen, hsum, hmax)
@@ -246,7 +263,9 @@ class NMPC(Controller):
                 g = gi + 2.0 * (J.T @ (W @ r))
                 H = Hi + 2.0 * (J.T @ W @ J)
             H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / n * jnp.eye(n)
-            Gr = con.jacobian(Rw, Xu, J)
+            Gr = con.jacobian(Rs, Xu, J)
+            if prob.du_max is not None:
+                Gr = jnp.concatenate([Gr, con.rate_jacobian(prob)])
             mu = 1e-9 * (1.0 + jnp.trace(H) / n)
             P = jnp.block([[H, jnp.zeros((n, ns))], [jnp.zeros((ns, n)), mu * jnp.eye(ns)]])
             q = jnp.concatenate([g, rho])
@@ -255,10 +274,26 @@ class NMPC(Controller):
             b_qp = jnp.concatenate([-rows[hard_i], -rows[soft_i]])
             qlo = jnp.concatenate([lo_b - z, jnp.zeros(ns)])
             qhi = jnp.concatenate([hi_b - z, jnp.full(ns, jnp.inf)])
-            qp = solve_qp_core(P, q, A_qp, b_qp, qlo, qhi)
-            d, eps = qp.z[:n], qp.z[n:]
-            y_h = qp.y[:nh]
-            nu_new = jnp.maximum(nu, 2.0 * jnp.max(y_h, initial=0.0))
+            qp = _QP_SOLVERS[self.qp](P, q, A_qp, b_qp, qlo, qhi)
+
+            def elastic():
+                # the linearised hard rows cannot all be met: minimise their violation with a
+                # large l1 weight (elastic mode), so the step heads for the least-violating input
+                nu_e = jnp.maximum(nu, 1e4 * (1.0 + jnp.max(jnp.abs(g))))
+                Pe = jnp.block([[P, jnp.zeros((n + ns, nh))], [jnp.zeros((nh, n + ns)), mu * jnp.eye(nh)]])
+                qe = jnp.concatenate([q, jnp.full(nh, nu_e)])
+                Ae = jnp.concatenate([A_qp, jnp.concatenate([-jnp.eye(nh), jnp.zeros((ns, nh))])], axis=1)
+                qe_lo = jnp.concatenate([qlo, jnp.zeros(nh)])
+                qe_hi = jnp.concatenate([qhi, jnp.full(nh, jnp.inf)])
+                e = _QP_SOLVERS[self.qp](Pe, qe, Ae, b_qp, qe_lo, qe_hi)
+                return e.z[:n + ns], e.converged, e.iterations, jnp.maximum(nu_e, 2.0 * jnp.max(e.y[:nh], initial=0.0))
+
+            def regular():
+                return (qp.z, qp.converged, jnp.zeros_like(qp.iterations),
+                        jnp.maximum(nu, 2.0 * jnp.max(qp.y[:nh], initial=0.0)))
+
+            zq, q_conv, q_it, nu_new = jax.lax.cond(qp.infeasible, elastic, regular) if nh else regular()
+            d, eps = zq[:n], zq[n:]
             lin_h = jnp.sum(jnp.maximum(rows[hard_i] + Gr[hard_i] @ d, 0.0))
             soft_now = jnp.sum(rho * jnp.maximum(rows[soft_i], 0.0))
             model_now = nu_new * hsum + soft_now
@@ -267,9 +302,8 @@ class NMPC(Controller):
             m_new = obj + nu_new * hsum
             resolvable = dec > 1e-12 * (1.0 + jnp.abs(m_new))
             small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(z)))
-            qp_ok = qp.converged | qp.infeasible
-            stop = (small | ~resolvable) & qp.converged
-            return Step(d, jnp.clip(z + d, lo, hi), dec, resolvable, stop, qp_ok, qp.iterations,
+            stop = (small | ~resolvable) & q_conv
+            return Step(d, jnp.clip(z + d, lo, hi), dec, resolvable, stop, q_conv, qp.iterations + q_it,
                         qp.kkt_error, nu_new)
 
         z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1)
@@ -290,4 +324,4 @@ def _implicit_cost(z, params):
     return tracking_cost(prob, x, z, u_ref, y_ref, w, theta, u_prev)
 
 
-jax.tree_util.register_dataclass(NMPC, data_fields=["prob"], meta_fields=["maxiter", "tol"])
+jax.tree_util.register_dataclass(NMPC, data_fields=["prob"], meta_fields=["maxiter", "tol", "qp"])

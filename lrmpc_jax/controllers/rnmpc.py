@@ -65,6 +65,7 @@ from ..horizon import input_cost
 from ..integrate import predict
 from ..problem import Problem, growth_extremes
 from ..sensitivity import chain_sensitivities, sample_jacobians, substep_states
+from ..solvers.admm_qp import solve_qp_admm_core
 from ..solvers.ineq_qp import solve_qp_core
 from ..solvers.minimax_qp import minimax_qp
 from ..solvers.sqp import Step, sqp
@@ -154,6 +155,11 @@ def _scenario_costs(prob, x, z, z_ref, y_ref, w, thetas, u_prev=None):
     return ci + jnp.einsum("si,ij,sj->s", R, prob.W, R)
 
 
+#: QP solvers of the constrained SQP step (``qp=`` option): the exact dual active-set method
+#: (default: exact and faster on these sizes, see benchmarks/bench_qp.py) or OSQP-style ADMM
+_QP_SOLVERS = {"exact": solve_qp_core, "admm": solve_qp_admm_core}
+
+
 @dataclasses.dataclass(frozen=True)
 class RNMPC(Controller):
     """Min-max robust NMPC over a parameter scenario set (paper (8)-(10), (80)).
@@ -168,6 +174,7 @@ class RNMPC(Controller):
         n_linearized: scenarios linearised per iteration, those of highest cost
             (default ``min(n_s, Np + 3)``; see the module docstring).
         ls_maxiter: backtracking halvings of the line search.
+        qp: QP solver of the constrained step: ``"exact"`` (default) or ``"admm"``.
 
     Raises:
         ValueError: unknown scenario name, wrong shape or non-finite scenario
@@ -187,6 +194,7 @@ class RNMPC(Controller):
     tol: float = 1e-10
     n_linearized: Optional[int] = None
     ls_maxiter: int = 30
+    qp: str = "exact"
 
     def __post_init__(self):
         # Runs again whenever JAX unflattens the pytree (with arrays, tracers or
@@ -197,6 +205,8 @@ class RNMPC(Controller):
                 raise ValueError(f"`prob` must be a lrmpc_jax Problem, got {type(self.prob).__name__}")
             object.__setattr__(self, "scenarios", scenario_set(self.prob, sc))
         check_options(self, ints=("maxiter", "ls_maxiter", "n_linearized"))
+        if self.qp not in _QP_SOLVERS:
+            raise ValueError(f"`qp` must be one of {tuple(_QP_SOLVERS)}, got {self.qp!r}")
 
     @property
     def n_scenarios(self) -> int:
@@ -231,7 +241,7 @@ class RNMPC(Controller):
         Np = z_ref.shape[0]  # flat length Np nu
         if prob.R is not None:
             u_prev = z_ref[:prob.model.nu] if u_prev is None else jnp.reshape(u_prev, (prob.model.nu,))
-        if prob.constraint_layout:
+        if prob.constrained:
             return self._solve_constrained(x, u_ref, y_ref, w, warm, u_prev)
 
         def evaluate(z):
@@ -329,10 +339,13 @@ class RNMPC(Controller):
         n_s = thetas.shape[0]
         z_ref, r_ref = u_ref.reshape(-1), y_ref.reshape(-1)
         n = z_ref.shape[0]
-        Rw = con.rows(prob)
+        Rs = con.rows(prob)  # state/output rows
+        Rw = con.with_rate_rows(prob, Rs)  # ... followed by the input-rate rows (the same in every scenario)
         hard_i, soft_i = np.flatnonzero(Rw.hard), np.flatnonzero(Rw.soft)
         nh, ns = hard_i.size, soft_i.size
         rho = jnp.asarray(Rw.weight[soft_i])
+        if prob.du_max is not None and u_prev is None:
+            u_prev = z_ref[:prob.model.nu]
         lo_b, hi_b = jnp.broadcast_to(lo, (n,)), jnp.broadcast_to(hi, (n,))
         tol = self.tol
 
@@ -345,7 +358,9 @@ class RNMPC(Controller):
         def one_scenario(z, th):
             xs, _ = substep_states(prob.model, x, z.reshape(prob.u_shape), w_, th, prob.Td, prob.n_sub)
             ys = jax.vmap(prob.model.output)(xs)
-            rows = con.values(prob, Rw, xs, ys)
+            rows = con.values(prob, Rs, xs, ys)
+            if prob.du_max is not None:
+                rows = jnp.concatenate([rows, con.rate_values(prob, z, u_prev)])
             hsum, _, hmax = con.violations(Rw, rows)
             r = ys.reshape(-1) - r_ref
             return r @ W @ r, hsum, hmax, rows
@@ -368,7 +383,10 @@ class RNMPC(Controller):
             def lin(th):
                 Y, xs, A, B, T = sample_jacobians(prob, x, z.reshape(prob.u_shape), w_, th, wrt_theta=False)
                 J, _, Xu, _ = chain_sensitivities(prob, xs, A, B, T, states=True)
-                return Y.reshape(-1), J, con.jacobian(Rw, Xu, J)
+                Gr = con.jacobian(Rs, Xu, J)
+                if prob.du_max is not None:
+                    Gr = jnp.concatenate([Gr, con.rate_jacobian(prob)])
+                return Y.reshape(-1), J, Gr
 
             Y, J, Gr = jax.vmap(lin)(thetas)  # [n_s, Np ny], [n_s, Np ny, n], [n_s, m, n]
             Rr = Y - r_ref
@@ -399,7 +417,7 @@ class RNMPC(Controller):
             b_qp = jnp.concatenate([sc_b, h_b, s_b])
             qlo = jnp.concatenate([lo_b - z, jnp.array([-jnp.inf]), jnp.zeros(ne)])
             qhi = jnp.concatenate([hi_b - z, jnp.array([jnp.inf]), jnp.full(ne, jnp.inf)])
-            qp = solve_qp_core(P, q, A_qp, b_qp, qlo, qhi)
+            qp = _QP_SOLVERS[self.qp](P, q, A_qp, b_qp, qlo, qhi)
             d, t, eps = qp.z[:n], qp.z[n], qp.z[n + 1:]
             y_sc, y_h = qp.y[:n_s], qp.y[n_s:n_s + n_s * nh]
             nu_new = jnp.maximum(nu, 2.0 * jnp.max(y_h, initial=0.0))
@@ -437,4 +455,4 @@ class RNMPC(Controller):
 
 
 jax.tree_util.register_dataclass(RNMPC, data_fields=["prob", "scenarios"],
-                                 meta_fields=["maxiter", "tol", "n_linearized", "ls_maxiter"])
+                                 meta_fields=["maxiter", "tol", "n_linearized", "ls_maxiter", "qp"])
