@@ -10,7 +10,7 @@ controller with the exact dual active-set QP and with ADMM (``qp="admm"``). For
 the ADMM variants the closed loop is run too and its largest input difference
 from the exact one is reported. Then a vmapped batch of 100 LRMPC solves at 100
 states (the loop's states, perturbed) in one jitted call. ``--smoke``: 6 samples,
-the nominal NMPC and LRMPC only, a batch of 4.
+the NMPC loop only, a batch of 4 LRMPC solves.
 """
 
 from __future__ import annotations
@@ -50,9 +50,9 @@ def main():
     prob = cs.cstr_problem()
     u_ref, y_ref = (np.asarray(a) for a in prob.references(prob, steps))
     scen9 = cs.CSTR_DATA.scenarios()
-    ctrls = [("NMPC", "exact", lj.NMPC(prob)), ("LRMPC", "exact", lj.LRMPC(prob))]
+    ctrls = [("NMPC", "exact", lj.NMPC(prob))]
     if not args.smoke:
-        ctrls += [("NMPC", "admm", lj.NMPC(prob, qp="admm")),
+        ctrls += [("LRMPC", "exact", lj.LRMPC(prob)),("NMPC", "admm", lj.NMPC(prob, qp="admm")),
                   ("RNMPC-9", "exact", lj.RNMPC(prob, scenarios=scen9)),
                   ("RNMPC-9", "admm", lj.RNMPC(prob, scenarios=scen9, qp="admm")),
                   ("RNMPC-vertices", "exact", lj.RNMPC(prob, scenarios="vertices"))]
@@ -71,7 +71,7 @@ def main():
                 failed=int(np.sum(~np.asarray(tr.info.converged))), **extra)
     # vmapped batch of LRMPC solves
     n_b = 4 if args.smoke else 100
-    tr = loops[("LRMPC", "exact")]
+    tr = loops[("LRMPC", "exact") if ("LRMPC", "exact") in loops else ("NMPC", "exact")]
     rng = np.random.default_rng(0)
     base = np.asarray(tr.x[:-1])[rng.integers(0, steps, n_b)]
     xs = base * (1.0 + 0.01 * rng.standard_normal(base.shape))

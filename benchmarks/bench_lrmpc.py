@@ -1,4 +1,4 @@
-"""LRMPC benchmarks (issue 3, "Speed"): one JSON line per measurement on stdout.
+"""LRMPC benchmarks: one JSON line per measurement on stdout.
 
     python benchmarks/bench_lrmpc.py [--reps 7] [--quick] [--pin-core N] [--no-pinned-child] [--smoke]
 
@@ -94,7 +94,7 @@ def rrls_options(ctrl):
 
 
 def closed_loop_states(em, prob, ctrl, steps):
-    """Measured states [y_k, Q_k, S_k] and windows of one scenario-1 loop (SPEC 5.1)."""
+    """Measured states [y_k, Q_k, S_k] and windows of one loop of the paper's scenario 1."""
     refs = lj.case1_references(prob, steps=steps)
     with CompileTimer() as ct:
         t, tr = time_call(lj.simulate, ctrl, prob.x0, refs.u_ref, refs.y_ref, steps=steps,

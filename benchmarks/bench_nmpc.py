@@ -1,4 +1,4 @@
-"""NMPC speed (issue 2 targets): compile times, one solve per sample, a 144-step closed loop (JSON lines).
+"""NMPC speed: compile times, one solve per sample, a 144-step closed loop (JSON lines).
 
     python benchmarks/bench_nmpc.py [--repeats N] [--smoke]
 

@@ -1,4 +1,4 @@
-"""Benchmark of the min-max robust NMPC (RNMPC, issue 4): solve time and closed-loop accuracy (JSON lines).
+"""Benchmark of the min-max robust NMPC (RNMPC): solve time and closed-loop accuracy (JSON lines).
 
     python benchmarks/bench_rnmpc.py [--repeats N] [--no-closed-loop] [--smoke]
 

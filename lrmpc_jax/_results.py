@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+__all__ = ["SUCCESSFUL", "MAX_STEPS_REACHED", "NONFINITE", "QP_NOT_CONVERGED", "LINESEARCH_FAILED", "INFEASIBLE",
+    "MESSAGES", "message", "select", "worst"]
+
 SUCCESSFUL = 0
 MAX_STEPS_REACHED = 1
 NONFINITE = 2

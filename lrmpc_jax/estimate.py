@@ -28,6 +28,8 @@ import numpy as np
 from . import _checks
 from .integrate import step_sample
 
+__all__ = ["EKFState", "EKF"]
+
 
 class EKFState(NamedTuple):
     """Filter state: x [nx] estimate, P [nx, nx] covariance, innovation (last y - h(x-)),

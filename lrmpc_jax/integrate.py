@@ -13,6 +13,8 @@ from typing import Optional
 
 from jax import lax
 
+__all__ = ["UNROLL", "rk4_step", "step_sample", "rollout", "predict"]
+
 #: how many RK4 steps the inner loop unrolls (speed/compile-time trade-off).
 UNROLL = 1  # measured fastest on XLA:CPU (unrolling 5-50 was 5-60x slower)
 

@@ -18,6 +18,8 @@ from typing import Optional, Union
 
 import numpy as np
 
+__all__ = ["Model"]
+
 
 @dataclasses.dataclass(frozen=True)
 class Model:

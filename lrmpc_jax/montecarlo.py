@@ -20,7 +20,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import _checks
 from .simulate import _as_sequence, check_estimator, check_integral_gain, simulate_core
 
-#: runs per jitted call above which ``chunk_size="auto"`` splits a study (measured: per-run
+__all__ = ["AUTO_CHUNK", "MonteCarloResult", "draw_parameters", "noise_keys", "default_references", "monte_carlo",
+    "summarize"]
+
+#: runs per jitted call above which ``chunk_size="auto"`` splits a study (per-run
 #: time is lowest for batches of ~100-250 runs on a 2-core CPU; larger ones spill the caches)
 AUTO_CHUNK = 250
 
@@ -135,9 +138,8 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             :func:`~lrmpc_jax.simulate.simulate` (one estimator for every run).
         chunk_size: number of runs per jitted call: ``"auto"`` (default) runs up to
             ``AUTO_CHUNK`` = 250 runs in one call and larger studies in 250-run chunks:
-            bounded memory and better cache use (LRMPC on a 2-core CPU: 1000 runs in
-            18.2 s in one call, 16.7 s in chunks of 250; 10 000 runs peak at ~1.6 GB
-            chunked against ~3.7 GB in one call, 136 s against 186 s); ``None``
+            bounded memory and better cache use (the measurements behind the
+            default are in the README's performance section); ``None``
             forces one call; an integer sets the chunk. Every chunk has the same
             shape (the last is padded), so it compiles once.
 

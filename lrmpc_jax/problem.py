@@ -19,6 +19,8 @@ import numpy as np
 from . import _checks
 from .model import Model
 
+__all__ = ["Problem", "make_problem", "block_weights", "growth_extremes"]
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Problem:

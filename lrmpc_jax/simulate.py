@@ -40,6 +40,8 @@ from jax import lax
 from . import _checks
 from .integrate import step_sample
 
+__all__ = ["Trajectory", "simulate", "check_estimator", "check_integral_gain", "simulate_core"]
+
 
 class Trajectory(NamedTuple):
     """Closed-loop trajectory (add a leading run axis under vmap/Monte-Carlo).

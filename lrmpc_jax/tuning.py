@@ -36,6 +36,9 @@ from .montecarlo import default_references, draw_parameters, noise_keys
 from .problem import growth_extremes
 from .simulate import simulate_core
 
+__all__ = ["TuneResult", "weights_from_params", "params_from_weights", "with_weights", "closed_loop_objective",
+    "make_objective", "tune", "write_tuning_outputs"]
+
 
 class TuneResult(NamedTuple):
     """Attributes:

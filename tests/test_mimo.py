@@ -173,7 +173,7 @@ def test_closed_loop_monte_carlo_and_tuning(prob_rate, make_ctrl):
     one = lj.simulate(ctrl, prob_rate.x0, np.array([0.35, 0.23]), y_ref, steps=5, theta_plant=mc.theta[1],
                       key=lj.montecarlo.noise_keys(jax.random.PRNGKey(0), 3)[1])
     np.testing.assert_allclose(np.asarray(mc.u[1]), np.asarray(one.u), rtol=1e-10, atol=1e-12)
-    if type(ctrl).differentiable:
+    if isinstance(ctrl, lj.LRMPC):  # the paper's method; NMPC's closed-loop gradients are tested on the Droop
         res = lj.tune(ctrl, jax.random.PRNGKey(1), n_train=2, n_test=2, steps=4, iterations=2, progress=False,
                       references=(np.tile([0.35, 0.23], (4 + NP, 1)), np.tile(y_ref, (4 + NP, 1))))
         assert np.isfinite(res.test_after) and res.V.shape == (2 * NP, 2 * NP)

@@ -55,7 +55,7 @@ Measurements (``--only`` takes these names and/or controller names, comma-separa
     of the first call.
 
 Speed-up lines (``implementation: "scipy/jax"``, ``unit: "x"``) give scipy's
-median over JAX's median (``ratio_of_means`` too) and the issue-6 target:
+median over JAX's median (``ratio_of_means`` too) and the speed-up target:
 LRMPC per-sample >= 50x, NMPC and RNMPC >= 20x, 100-run Monte-Carlo >= 500x.
 
 ``--smoke`` runs every benchmark at tiny sizes (a couple of states and runs;
@@ -107,7 +107,7 @@ CONTROLLERS = ("NMPC", "RNMPC", "LRMPC")
 #: --smoke without controllers named: NMPC for the per-controller benchmarks, LRMPC for the scaling ones
 SMOKE_CONTROLLERS = ("NMPC", "LRMPC")
 
-#: issue 6 targets (scipy / jax).
+#: speed-up targets of the project (scipy / jax).
 TARGETS = {("per_sample", "LRMPC"): 50.0, ("per_sample", "NMPC"): 20.0, ("per_sample", "RNMPC"): 20.0,
            ("monte_carlo", "NMPC"): 500.0, ("monte_carlo", "RNMPC"): 500.0, ("monte_carlo", "LRMPC"): 500.0}
 

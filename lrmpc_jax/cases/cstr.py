@@ -70,6 +70,12 @@ import numpy as np
 
 from ..model import Model
 
+__all__ = ["K0_AB", "K0_BC", "K0_AD", "E_A_AB", "E_A_BC", "E_A_AD", "H_R_AB", "H_R_BC", "H_R_AD", "RHO", "CP",
+    "CP_K", "A_R", "V_R", "M_K", "T_IN", "K_W", "C_A0", "KELVIN", "X_SCALE", "U_SCALE", "CSTR_STATE_NAMES",
+    "CSTR_INPUT_NAMES", "CSTR_THETA_NAMES", "CSTR_THETA_NOM", "scale_x", "unscale_x", "scale_u", "unscale_u",
+    "cstr_rhs_physical", "cstr_rhs", "cstr_output", "CSTR", "CSTRData", "CSTR_DATA", "cstr_steady_input",
+    "cstr_problem"]
+
 # ----------------------------------------------------------------------------- constants
 # All physical constants of the model, in do-mpc's units (time in hours).
 

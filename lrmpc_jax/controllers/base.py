@@ -59,6 +59,8 @@ import numpy as np
 from .. import _checks
 from ..sensitivity import check_mpc_inputs
 
+__all__ = ["COMMON_FIELDS", "shift", "warm_u", "warm_from_reference", "check_options", "Controller", "fallback"]
+
 #: the fields every controller solution starts with, in this order
 COMMON_FIELDS = ("u", "value", "converged", "status", "fallback", "iterations")
 

@@ -34,6 +34,8 @@ from ..sensitivity import chain_sensitivities, linearize_core, sample_jacobians
 from ..solvers.rrls import SEARCHES, rrls_core
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
+__all__ = ["LRMPCSolution", "LRMPC"]
+
 
 class LRMPCSolution(NamedTuple):
     """Solution of :class:`LRMPC`.

@@ -32,6 +32,8 @@ from ..solvers.qp import solve_box_qp_core
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
+__all__ = ["NMPCSolution", "tracking_cost", "gauss_newton_step", "NMPC"]
+
 
 class NMPCSolution(NamedTuple):
     """Solution of :class:`NMPC`.

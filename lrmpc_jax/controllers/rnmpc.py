@@ -71,6 +71,8 @@ from ..solvers.minimax_qp import minimax_qp
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
+__all__ = ["ACTIVE_RTOL", "RNMPCSolution", "scenario_set", "RNMPC"]
+
 #: relative tie tolerance defining ``active_set`` (scenarios at the worst-case cost).
 ACTIVE_RTOL = 1e-7
 

@@ -19,6 +19,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+__all__ = ["implicit_box_argmin"]
+
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
 def implicit_box_argmin(cost, u_star, params, lo, hi):

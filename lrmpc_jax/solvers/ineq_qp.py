@@ -71,6 +71,9 @@ from jax.scipy.linalg import lu_factor, lu_solve, solve_triangular
 from .. import _checks
 from .. import _results as R_
 
+__all__ = ["IneqQPSolution", "stack_constraints", "kkt_residual", "sequential_vmap", "solve_qp_core", "validate_qp",
+    "solve_qp"]
+
 
 class IneqQPSolution(NamedTuple):
     """Result of :func:`solve_qp` (and of :func:`lrmpc_jax.solvers.admm_qp.solve_qp_admm`).

@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+__all__ = ["INV_PHI", "GoldenResult", "GoldenState", "golden_section", "grid_search"]
+
 INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
 
 

@@ -19,6 +19,8 @@ from jax import lax
 
 from .qp import blocking_bound
 
+__all__ = ["MinimaxQPSolution", "minimax_qp"]
+
 
 class MinimaxQPSolution(NamedTuple):
     """Result of :func:`minimax_qp`.

@@ -39,6 +39,8 @@ from jax import lax
 from .. import _checks
 from .. import _results as R_
 
+__all__ = ["QPSolution", "blocking_bound", "solve_box_qp_core", "solve_box_qp"]
+
 
 class QPSolution(NamedTuple):
     """Result of :func:`solve_box_qp`.

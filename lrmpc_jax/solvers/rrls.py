@@ -60,6 +60,8 @@ from .. import _results as RES
 from .linesearch import GoldenResult, golden_section, grid_search
 from .qp import QPSolution, solve_box_qp_core
 
+__all__ = ["HARD_CASE_EPS", "RRLSSolution", "SEARCHES", "rrls_core", "rrls", "rrls_lower_level"]
+
 #: relative offset of the bracket's lower end above lambda_min
 HARD_CASE_EPS = 1e-13
 

@@ -49,6 +49,8 @@ from jax import lax
 
 from .. import _results as RES
 
+__all__ = ["Step", "SQPResult", "sqp"]
+
 
 class Step(NamedTuple):
     """What a subproblem returns to the driver.

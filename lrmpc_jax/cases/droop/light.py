@@ -6,6 +6,8 @@ import jax.numpy as jnp
 
 from .problem import I_OPT_PAPER
 
+__all__ = ["day_night_light"]
+
 
 def day_night_light(t, amplitude=280.0, base=None):
     """The paper's day/night plant light I(t) = 280 max(0, sin(2 pi t))^2 + I_opt (t in days)."""

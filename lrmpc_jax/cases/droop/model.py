@@ -14,6 +14,8 @@ import jax.numpy as jnp
 
 from ...model import Model
 
+__all__ = ["DROOP_THETA_NOM", "DROOP_THETA_NAMES", "droop_light_factor", "droop_rhs", "droop_output", "DROOP"]
+
 #: Table I of the paper: [rho_m, K_s, mu_bar, K_Q, K_sI, K_iI].
 DROOP_THETA_NOM = (9.3, 0.105, 2.0, 1.8, 150.0, 2000.0)
 DROOP_THETA_NAMES = ("rho_m", "K_s", "mu_bar", "K_Q", "K_sI", "K_iI")

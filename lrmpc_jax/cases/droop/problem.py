@@ -10,6 +10,9 @@ from ...problem import Problem, growth_extremes, make_problem
 from .model import DROOP, DROOP_THETA_NOM
 from .references import case1_references
 
+__all__ = ["TS_PAPER", "TD_PAPER", "S_IN_PAPER", "I_OPT_PAPER", "X0_PAPER", "paper_problem", "theta_real",
+    "theta_mirror"]
+
 #: Table II: sampling period 10 min and RK4 step 12 s, in days.
 TS_PAPER = 1.0 / 144.0
 TD_PAPER = 1.0 / 7200.0

@@ -21,6 +21,9 @@ from ...integrate import step_sample
 from ...solvers.linesearch import golden_section
 from .model import DROOP, droop_light_factor
 
+__all__ = ["equilibrium_core", "equilibrium", "CASE1_D_REF", "case1_d_ref", "References", "response",
+    "case1_references", "case2_references"]
+
 # ---------------------------------------------------------------- equilibrium
 
 
