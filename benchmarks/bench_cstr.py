@@ -6,10 +6,11 @@ Along the 50-sample nominal closed loop of ``lrmpc cstr`` (alpha = beta = 1), th
 public ``ctrl.solve`` is timed at every sample, warm-started from the previous
 solution as in the loop (median / max after compilation, ms), for NMPC, RNMPC
 (do-mpc's 9 scenarios; the 4 box vertices) and LRMPC, each constrained
-controller with the exact dual active-set QP and with ADMM (``qp="admm"``). For
+controller with the exact dual active-set QP and the NMPC also with ADMM (``qp="admm"``;
+the RNMPC too with ``--rnmpc-admm``). For
 the ADMM variants the closed loop is run too and its largest input difference
-from the exact one is reported. Then a vmapped batch of 100 LRMPC solves at 100
-states (the loop's states, perturbed) in one jitted call. ``--smoke``: 6 samples,
+from the exact one is reported. Then a vmapped batch of 40 LRMPC solves at 40
+states (the loop's states, perturbed) in one jitted call (40: see the note in ``main``). ``--smoke``: 6 samples,
 the NMPC loop only, a batch of 4 LRMPC solves.
 """
 
@@ -44,6 +45,7 @@ def per_sample(ctrl, traj, u_ref, y_ref, Np, repeats=2):
 
 def main():
     ap = add_smoke(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    ap.add_argument("--rnmpc-admm", action="store_true", help="also the 9-scenario RNMPC with ADMM (slow)")
     args = ap.parse_args()
     em = Emitter(common=smoke_fields(args))
     steps = 6 if args.smoke else 50
@@ -54,8 +56,9 @@ def main():
     if not args.smoke:
         ctrls += [("LRMPC", "exact", lj.LRMPC(prob)),("NMPC", "admm", lj.NMPC(prob, qp="admm")),
                   ("RNMPC-9", "exact", lj.RNMPC(prob, scenarios=scen9)),
-                  ("RNMPC-9", "admm", lj.RNMPC(prob, scenarios=scen9, qp="admm")),
                   ("RNMPC-vertices", "exact", lj.RNMPC(prob, scenarios="vertices"))]
+        if args.rnmpc_admm:  # minutes: ADMM on the 9-scenario QPs (~1400 rows)
+            ctrls.append(("RNMPC-9", "admm", lj.RNMPC(prob, scenarios=scen9, qp="admm")))
     loops = {}
     for name, qp, ctrl in ctrls:
         tr = block(lj.simulate(ctrl, prob.x0, u_ref, y_ref, steps=steps, noise_std=0.0))
@@ -70,7 +73,9 @@ def main():
                 mean_abs_error_Cb=float(np.mean(np.abs(X[1:, 1] - 0.6))), max_T_R=float(X[:, 2].max()),
                 failed=int(np.sum(~np.asarray(tr.info.converged))), **extra)
     # vmapped batch of LRMPC solves
-    n_b = 4 if args.smoke else 100
+    # 40, not 100: a vmapped batch of 100 constrained LRMPC solves at these perturbed states takes
+    # minutes (a slow path under vmap that single solves of the same states do not show; open)
+    n_b = 4 if args.smoke else 40
     tr = loops[("LRMPC", "exact") if ("LRMPC", "exact") in loops else ("NMPC", "exact")]
     rng = np.random.default_rng(0)
     base = np.asarray(tr.x[:-1])[rng.integers(0, steps, n_b)]

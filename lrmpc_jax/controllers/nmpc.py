@@ -32,7 +32,7 @@ from ..solvers.qp import solve_box_qp_core
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
-__all__ = ["NMPCSolution", "tracking_cost", "gauss_newton_step", "NMPC"]
+__all__ = ["NMPCSolution", "tracking_cost", "gauss_newton_terms", "gauss_newton_step", "NMPC"]
 
 
 class NMPCSolution(NamedTuple):
@@ -75,6 +75,25 @@ def tracking_cost(prob, x, u, u_ref, y_ref, w, theta=None, u_prev=None):
 def _u_prev(prob, u_prev, z_ref):
     """The previous input for the rate penalty (default: the first reference input)."""
     return z_ref[:prob.model.nu] if u_prev is None else jnp.reshape(u_prev, (prob.model.nu,))
+
+
+def gauss_newton_terms(prob, z, z_ref, r, J, u_prev=None):
+    """Gradient and (regularised, symmetric) Gauss-Newton Hessian of the tracking cost in z.
+
+    ``r`` = Y - y_ref (flat), ``J`` = dY/dz; with ``prob.R`` the input-rate terms
+    are added (u_{k-1} = ``u_prev``).
+    """
+    V, W = prob.V, prob.W
+    n = z.shape[0]
+    if prob.R is None:
+        e = z - z_ref
+        g = 2.0 * (V @ e + J.T @ (W @ r))
+        H = 2.0 * (V + J.T @ W @ J)
+    else:
+        _, gi, Hi = input_cost(prob, z, z_ref, u_prev)
+        g = gi + 2.0 * (J.T @ (W @ r))
+        H = Hi + 2.0 * (J.T @ W @ J)
+    return g, 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / n * jnp.eye(n)
 
 
 def gauss_newton_step(model, lo, hi, tol):
@@ -177,7 +196,6 @@ class NMPC(Controller):
         w = prob.w if w is None else w
         lo, hi = prob.u_lo, prob.u_hi
         z_ref, r_ref = u_ref.reshape(-1), y_ref.reshape(-1)
-        n = z_ref.shape[0]
 
         def evaluate(z):
             xs, xsub = substep_states(prob.model, x, z.reshape(prob.u_shape), w, theta, prob.Td, prob.n_sub)
@@ -192,16 +210,7 @@ class NMPC(Controller):
             A, B, T = jacobians_along(prob, xsub, z.reshape(prob.u_shape), w, theta, wrt_theta=False)
             J, _ = chain_sensitivities(prob, xs, A, B, T)
             r = jax.vmap(prob.model.output)(xs).reshape(-1) - r_ref
-            if prob.R is None:
-                e = z - z_ref
-                g = 2.0 * (V @ e + J.T @ (W @ r))
-                H = 2.0 * (V + J.T @ W @ J)
-            else:
-                _, gi, Hi = input_cost(prob, z, z_ref, u_prev)
-                g = gi + 2.0 * (J.T @ (W @ r))
-                H = Hi + 2.0 * (J.T @ W @ J)
-            H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / n * jnp.eye(n)
-            return g, H
+            return gauss_newton_terms(prob, z, z_ref, r, J, u_prev)
 
         z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1)
         s = sqp(evaluate, gauss_newton_step(model, lo, hi, self.tol), z0, None,
@@ -257,14 +266,7 @@ class NMPC(Controller):
             A, B, T = jacobians_along(prob, xsub, z.reshape(prob.u_shape), w, theta, wrt_theta=False)
             J, _, Xu, _ = chain_sensitivities(prob, xs, A, B, T, states=True)
             r = jax.vmap(prob.model.output)(xs).reshape(-1) - r_ref
-            if prob.R is None:
-                g = 2.0 * (V @ (z - z_ref) + J.T @ (W @ r))
-                H = 2.0 * (V + J.T @ W @ J)
-            else:
-                _, gi, Hi = input_cost(prob, z, z_ref, u_prev)
-                g = gi + 2.0 * (J.T @ (W @ r))
-                H = Hi + 2.0 * (J.T @ W @ J)
-            H = 0.5 * (H + H.T) + 1e-12 * jnp.trace(H) / n * jnp.eye(n)
+            g, H = gauss_newton_terms(prob, z, z_ref, r, J, u_prev)
             Gr = con.jacobian(Rs, Xu, J)
             if prob.du_max is not None:
                 Gr = jnp.concatenate([Gr, con.rate_jacobian(prob)])

@@ -175,7 +175,8 @@ def _constrained_qp(prep, lo, hi, d, maxiter):
     b = jnp.concatenate([prep.s, -prep.s, prep.h[hard_i], prep.h[soft_i]])
     qlo = jnp.concatenate([lo, jnp.full(k, -jnp.inf), jnp.zeros(ns)])
     qhi = jnp.concatenate([hi, jnp.full(k, jnp.inf), jnp.full(ns, jnp.inf)])
-    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=maxiter)
+    # bounded active-set work per QP (a cycling lane would otherwise hold a whole vmapped batch)
+    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=4 * nv + 40 if maxiter is None else maxiter)
     mu = sol.y[:k] - sol.y[k:2 * k]
     z = sol.z[:n]
     free = ~(sol.active_lo[:n] | sol.active_hi[:n])
