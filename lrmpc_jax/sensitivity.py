@@ -72,9 +72,8 @@ def sample_jacobians(prob, x, u_seq, w=None, theta=None, *, wrt_theta=True):
     rollout (all ``Np * n_sub`` of them in one vmapped call), then composed by the
     chain rule along each sample. This is the same forward-mode derivative as
     ``jax.jacfwd`` of the whole ``n_sub``-step map (checked in the tests, ~1e-15),
-    but its sequential depth is that of the primal rollout only: on CPU about
-    1.5x faster for one solve and for vmapped batches than differentiating through
-    the substep loop.
+    but its sequential depth is that of the primal rollout only (the benchmarks
+    compare it with differentiating through the substep loop).
 
     With ``wrt_theta=False`` only (x, u) are differentiated and T is zero.
 

@@ -72,7 +72,7 @@ def _solve_quasidefinite(K, r):
     is the LDL^T factorisation (Vanderbei 1995; Gill, Saunders & Shinnerl 1996),
     and the pivots are positive on the P block and negative on the D block.
     Written as a static sequence of rank-1 updates it vectorises under ``vmap``
-    (about 3x faster than batched LAPACK LU for 100 11x11 systems on CPU).
+    (where batched LAPACK LU does not).
     """
     n = K.shape[0]
     aug = jnp.concatenate([K, r[:, None]], axis=1)
