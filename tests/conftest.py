@@ -9,6 +9,9 @@ jax.config.update("jax_enable_x64", True)
 # serialising one), late in the session, never in a module run alone. Compiling
 # again is slower but cannot crash that way. LRMPC_TEST_CACHE=<dir> turns a
 # persistent cache back on (e.g. for quick local reruns of single modules).
+# The `lrmpc` command keeps a persistent cache by default; command-line runs started by
+# the tests (subprocesses inherit this) stay cold and write nothing to the user's cache.
+os.environ.setdefault("LRMPC_CACHE_DIR", "off")
 _cache = os.environ.get("LRMPC_TEST_CACHE")
 if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
@@ -42,3 +45,57 @@ def _release_compiled_programs():
     """
     yield
     jax.clear_caches()
+
+
+# --- where the suite's time goes: XLA programs compiled and wall time per test module ---
+_MODULE_STATS: dict = {}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _count_compiles(request):
+    """Record the programs XLA compiled and the wall time of each test module (printed at the
+    end of the run, and written to ``$LRMPC_TEST_STATS`` as JSON when that is set)."""
+    import time
+
+    from lrmpc_jax.app.compile_stats import CompileStats
+
+    stats = CompileStats.start()
+    n0, c0, t0 = stats.programs, stats.compile_s, time.perf_counter()
+    yield
+    _MODULE_STATS[request.module.__name__] = {"programs": stats.programs - n0,
+                                              "compile_s": round(stats.compile_s - c0, 2),
+                                              "wall_s": round(time.perf_counter() - t0, 2)}
+
+
+def pytest_sessionfinish(session):
+    """Under pytest-xdist, a worker hands its module statistics to the controller."""
+    out = getattr(session.config, "workeroutput", None)
+    if out is not None:
+        import json
+
+        out["lrmpc_module_stats"] = json.dumps(_MODULE_STATS)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    import json
+
+    _MODULE_STATS.update(json.loads(getattr(node, "workeroutput", {}).get("lrmpc_module_stats", "{}")))
+
+
+def pytest_terminal_summary(terminalreporter):
+    if not _MODULE_STATS:
+        return
+    rows = sorted(_MODULE_STATS.items(), key=lambda kv: -kv[1]["wall_s"])
+    tot = {k: round(sum(r[k] for _, r in rows), 1) for k in ("programs", "compile_s", "wall_s")}
+    terminalreporter.write_sep("-", f"XLA programs compiled per module (total {tot['programs']:.0f} programs, "
+                                    f"{tot['compile_s']} s compiling, {tot['wall_s']} s in modules)")
+    for name, r in rows[:12]:
+        terminalreporter.write_line(f"{name:40s} {r['wall_s']:8.1f} s  {r['programs']:6d} programs  "
+                                    f"{r['compile_s']:7.1f} s compile")
+    path = os.environ.get("LRMPC_TEST_STATS")
+    if path:
+        import json
+
+        with open(path, "w") as f:
+            json.dump({"total": tot, "modules": dict(rows)}, f, indent=1)

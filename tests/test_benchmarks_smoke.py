@@ -33,8 +33,8 @@ pytestmark = pytest.mark.slow
 def _env():
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    for var in ("LRMPC_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR"):  # measure nothing from a cache, write none
-        env.pop(var, None)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env["LRMPC_CACHE_DIR"] = "off"  # measure nothing from a cache, write none
     return env
 
 

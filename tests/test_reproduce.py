@@ -28,7 +28,7 @@ def run(tmp_path_factory):
     pile up in the test session's process)."""
     out = tmp_path_factory.mktemp("reproduce")
     cmd = [sys.executable, "-m", "lrmpc_jax.app.cli", "reproduce", "--quick", "--no-progress", "--out", str(out)]
-    env = {k: v for k, v in os.environ.items() if k != "LRMPC_CACHE_DIR"}
+    env = dict(os.environ, LRMPC_CACHE_DIR="off")  # a cold run: no persistent cache read or written
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
     assert "wrote figures, tables and summary.json" in res.stdout

@@ -245,34 +245,108 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _enable_compilation_cache():
-    """Persist XLA compilations between command-line runs when ``LRMPC_CACHE_DIR`` names a folder.
+_CACHE_OFF = ("off", "0", "none", "false", "no")
 
-    Off by default: XLA crashed twice in this project's long test sessions while reading
-    or writing its persistent cache, and a first run must not fail for a speed-up of reruns.
-    """
+
+def default_cache_root() -> str:
+    """The platform's usual per-user cache folder for lrmpc_jax.
+
+    ``$XDG_CACHE_HOME/lrmpc_jax`` (default ``~/.cache/lrmpc_jax``) on Linux and other
+    Unix systems, ``~/Library/Caches/lrmpc_jax`` on macOS, ``%LOCALAPPDATA%\\lrmpc_jax``
+    on Windows."""
     import os
 
-    path = os.environ.get("LRMPC_CACHE_DIR")
-    if not path or os.environ.get("LRMPC_NO_CACHE"):
-        return
+    if sys.platform == "darwin":
+        base = os.path.expanduser("~/Library/Caches")
+    elif os.name == "nt":
+        base = os.environ.get("LOCALAPPDATA") or os.path.expanduser("~/AppData/Local")
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
+    return os.path.join(base, "lrmpc_jax")
+
+
+def compilation_cache_dir():
+    """Where the command line keeps compiled programs, or ``None`` when the cache is off.
+
+    ``LRMPC_CACHE_DIR`` overrides the root (:func:`default_cache_root`); ``LRMPC_CACHE_DIR=off``
+    (or ``0``/``none``/``false``/``no``) turns the cache off. Under the root, one subfolder per
+    version of lrmpc_jax, jax and jaxlib: a new version never reads another's entries (JAX's
+    own cache keys also hash the program, the backend and the compiler version)."""
+    import os
+
+    env = os.environ.get("LRMPC_CACHE_DIR")
+    if env is not None and env.strip().lower() in _CACHE_OFF + ("",):
+        return None
+    import jax
+    import jaxlib
+
+    from .. import __version__
+
+    root = env or default_cache_root()
+    return os.path.join(root, f"lrmpc_jax-{__version__}_jax-{jax.__version__}_jaxlib-{jaxlib.__version__}")
+
+
+def _enable_compilation_cache():
+    """Persist XLA compilations between command-line runs (on by default, see README).
+
+    The library itself never turns the cache on; only the ``lrmpc`` command does. A
+    cache folder that cannot be created or written leaves the run uncached (with a
+    note on stderr) instead of failing it."""
+    import os
+
+    path = compilation_cache_dir()
+    if path is None:
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".probe-{os.getpid()}")
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as e:
+        print(f"lrmpc: compilation cache off ({path} is not writable: {e})", file=sys.stderr)
+        return None
     import jax
 
     try:
         jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        # every program, however small: a command compiles a few dozen, most of them tiny
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     except Exception:  # an older/newer JAX without these options: run uncached
-        pass
+        return None
+    return path
+
+
+def _report_compiles(stats, args):
+    """Print the compile count of this command and write it next to its results."""
+    import json
+    import os
+
+    snap = stats.snapshot()
+    out = getattr(args, "out", None)
+    if out and os.path.isdir(out):
+        with open(os.path.join(out, f"compile_stats_{args.cmd}.json"), "w") as f:
+            json.dump(snap, f, indent=1)
+    print(f"compiled {snap['programs']} XLA programs in {snap['compile_s']:.1f} s "
+          f"(tracing {snap['trace_s']:.1f} s, lowering {snap['lower_s']:.1f} s; "
+          f"{snap['cache_hits']} read from the persistent cache)", file=sys.stderr)
 
 
 def main(argv=None) -> int:
+    import os
+
     p = build_parser()
     args = p.parse_args(argv)
     if not getattr(args, "cmd", None):
         p.print_help()
         return 0
-    _enable_compilation_cache()
+    from .compile_stats import CompileStats
+
+    stats = CompileStats.start()
+    if args.cmd != "bench" or os.environ.get("LRMPC_CACHE_DIR"):  # the benchmarks measure real compiles
+        _enable_compilation_cache()
     args.func(args)
+    _report_compiles(stats, args)
     return 0
 
 

@@ -36,11 +36,13 @@ def _controllers(prob, quick: bool):
 
 
 def _time_solves(ctrl, xs, U, Yr):
-    """Per-sample solve times (s) of ``ctrl.solve`` on recorded states, after compilation."""
-    sol = ctrl.solve(xs[0], U[0], Yr[0])
-    jax.block_until_ready(ctrl.solve(xs[0], U[0], Yr[0], warm=sol))  # compile the warm-start variant too
+    """Per-sample solve times (s) of ``ctrl.solve`` on recorded states, after compilation.
+
+    Warm-started as in the closed loop (sample 0 from ``ctrl.init_warm``, then the previous
+    solution), so one program per controller is compiled (a ``warm=None`` call would be another)."""
+    warm = ctrl.init_warm(U[0])
+    jax.block_until_ready(ctrl.solve(xs[0], U[0], Yr[0], warm=warm))  # compile
     times = []
-    warm = None
     for k in range(xs.shape[0]):
         t0 = time.perf_counter()
         sol = ctrl.solve(xs[k], U[k], Yr[k], warm=warm)
