@@ -7,7 +7,7 @@ Each command runs in a fresh process (``python -m lrmpc_jax.app.cli ...``), firs
 folder, filled by the cold run), ``--repeats`` times each. From every run: the
 wall time of the process and the compile breakdown the command writes
 (``compile_stats_<command>.json``: XLA programs, seconds compiling, tracing and
-lowering, persistent-cache hits, the functions that cost most). Then the first
+lowering, persistent-cache hits). Then the first
 ``simulate`` of each controller in a fresh process without any cache (compile +
 one day of 144 samples). One JSON line per measurement (median over repeats).
 
@@ -53,15 +53,41 @@ print(json.dumps({"import_s": t1 - t0, "first_simulate_s": t2 - t1}))
 """
 
 
-def run_command(args, cache_dir, out_dir):
+#: the child process: counts compiles itself (so that it also measures an older checkout, ``--tree``)
+CHILD = """
+import json, sys, time
+import jax.monitoring as mon
+n = {"programs": 0, "compile_s": 0.0, "cache_hits": 0}
+def on_duration(event, duration, **kw):
+    if event == "/jax/core/compile/backend_compile_duration":
+        n["programs"] += 1
+        n["compile_s"] += duration
+def on_event(event, **kw):
+    if event == "/jax/compilation_cache/cache_hits":
+        n["cache_hits"] += 1
+mon.register_event_duration_secs_listener(on_duration)
+mon.register_event_listener(on_event)
+from lrmpc_jax.app import cli
+t0 = time.perf_counter()
+cli.main(sys.argv[2:])
+n["command_s"] = time.perf_counter() - t0
+with open(sys.argv[1], "w") as f:
+    json.dump(n, f)
+"""
+
+
+def run_command(args, cache_dir, out_dir, tree=None):
     env = dict(os.environ, LRMPC_CACHE_DIR=cache_dir)
-    cmd = [sys.executable, "-m", "lrmpc_jax.app.cli", *args, "--out", out_dir]
+    if tree:
+        env["PYTHONPATH"] = os.path.abspath(tree) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    stats = os.path.join(out_dir, "bench_compile_child.json")
+    cmd = [sys.executable, "-c", CHILD, stats, *args, "--out", out_dir]
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800, cwd=tree or None)
     wall = time.perf_counter() - t0
     if p.returncode:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")
-    with open(os.path.join(out_dir, f"compile_stats_{args[0]}.json")) as f:
+        raise RuntimeError(f"{' '.join(args)} failed:\n{p.stderr[-3000:]}")
+    with open(stats) as f:
         return wall, json.load(f)
 
 
@@ -69,6 +95,8 @@ def main():
     ap = add_smoke(argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
     ap.add_argument("--repeats", type=int, default=2, help="cold/warm pairs per command (default 2)")
     ap.add_argument("--commands", default=None, help=f"comma list from {', '.join(COMMANDS)} (default: all)")
+    ap.add_argument("--tree", default=None,
+                    help="run the commands of another checkout of the project (e.g. an older commit's worktree)")
     args = ap.parse_args()
     em = Emitter(common=smoke_fields(args))
     if args.smoke:
@@ -82,15 +110,13 @@ def main():
         for _ in range(repeats):
             with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
                 for mode in ("cold", "warm"):
-                    rows[mode].append(run_command(cmd, cache, out))
+                    rows[mode].append(run_command(cmd, cache, out, args.tree))
         for mode, runs in rows.items():
             walls = [w for w, _ in runs]
             last = runs[-1][1]
             em.emit(f"command_{mode}", walls, controller=name, implementation="lrmpc cli", unit="s",
-                    command="lrmpc " + " ".join(cmd),
-                    programs=last["programs"], compile_s=float(np.median([s["compile_s"] for _, s in runs])),
-                    trace_s=last["trace_s"], lower_s=last["lower_s"], cache_hits=last["cache_hits"],
-                    top_functions=last["top_functions"][:5])
+                    command="lrmpc " + " ".join(cmd), tree=args.tree or ".", programs=last["programs"],
+                    compile_s=float(np.median([s["compile_s"] for _, s in runs])), cache_hits=last["cache_hits"])
     for c in sims:
         vals = []
         for _ in range(repeats):

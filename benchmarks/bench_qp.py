@@ -6,7 +6,9 @@ Random condensed-MPC instances ``min 1/2 z'Pz + q'z  s.t. -1 <= z <= 1, A z <= b
 z stacks Np inputs of nu = 2, A z <= b are upper and lower bounds on the nx = 4
 predicted states (m = 2 nx Np rows), built around a feasible trajectory so that
 a good share of the rows is active. Sizes: n = 20 (Np = 10), m = 80 and n = 40
-(Np = 20), m = 160, and the box-only QPs of the same P, q (m = 0).
+(Np = 20), m = 160, and the box-only QPs of the same P, q (m = 0); and the paper problem's
+own subproblems (``droop_np5_box``: the Droop NMPC's Gauss-Newton step QPs, n = 5, box only,
+along the scenario-1 closed loop; see :func:`droop_qps`).
 
 Lines (times in ms, after compilation, results blocked on):
   qp_single_<size>_<solver>   one jitted solve per instance: the median of ``--reps``
@@ -15,7 +17,7 @@ Lines (times in ms, after compilation, results blocked on):
                               over the instances), compile_s
   qp_batch100_<size>_<solver> one ``jax.vmap`` call over 100 instances (``--reps``
                               repeats); extras as above for the batch
-``--smoke``: the n = 20, m = 80 size only, 2 instances, 3 repeats, a batch of 8 (a few
+``--smoke``: the n = 20, m = 80 size and the Droop QPs only, 2 instances, 3 repeats, a batch of 8 (a few
 seconds plus the four compilations).
 """
 
@@ -96,7 +98,41 @@ def mpc_qp(rng, Np=10, nu=2, nx=4, margin=0.6, box_only=False):
     return P, q, A, b, -np.ones(Np * nu), np.ones(Np * nu)
 
 
-SIZES = [("n20_m80", 10, False), ("n40_m160", 20, False), ("n20_box", 10, True), ("n40_box", 20, True)]
+def droop_qps(count, seed=0):
+    """The paper problem's own subproblems: Gauss-Newton QPs of the Droop NMPC (Np = 5, box 0 <= D <= 1.6).
+
+    At ``count`` states of the scenario-1 closed loop (NMPC, theta_real plant) with the biomass X
+    scaled by U(0.6, 1.4) (so that some bounds bind at the optimum), linearised at the
+    clipped reference window perturbed by U(-0.4, 0.4): the step
+    QP ``min g'd + 1/2 d'Hd, u_min - u <= d <= u_max - u`` the NMPC solves, in the (P, q, A, b, lo, hi)
+    form with no general rows."""
+    import lrmpc_jax as lj
+    from lrmpc_jax.controllers.nmpc import gauss_newton_terms
+    from lrmpc_jax.integrate import predict
+
+    prob = lj.paper_problem()
+    ref = lj.case1_references(prob, 144)
+    traj = lj.simulate(lj.NMPC(prob), prob.x0, ref.u_ref, ref.y_ref, steps=144, theta_plant=lj.theta_real(prob),
+                       noise_std=0.0)
+    rng = np.random.default_rng(seed)
+    Np = prob.Np
+    lo_u, hi_u = np.full(Np, float(prob.u_min)), np.full(Np, float(prob.u_max))
+    out = []
+    for k in np.linspace(0, 143, count).astype(int):
+        x = traj.x[k] * jnp.asarray([rng.uniform(0.6, 1.4), 1.0, 1.0])  # X off its trajectory: bounds bind
+        u_ref = jnp.asarray(ref.u_ref[k:k + Np])
+        y_ref = jnp.asarray(ref.y_ref[k:k + Np])
+        u = jnp.clip(u_ref + rng.uniform(-0.4, 0.4, Np), prob.u_min, prob.u_max)
+        fY = lambda v, x=x: predict(prob, x, v, prob.theta_nom, None)
+        J = jax.jacfwd(fY)(u)
+        g, H = gauss_newton_terms(prob, u, u_ref, fY(u) - y_ref, J)
+        out.append((np.asarray(H), np.asarray(g), np.zeros((0, Np)), np.zeros(0), lo_u - np.asarray(u),
+                    hi_u - np.asarray(u)))
+    return out
+
+
+SIZES = [("n20_m80", 10, False), ("n40_m160", 20, False), ("n20_box", 10, True), ("n40_box", 20, True),
+         ("droop_np5_box", None, True)]
 
 
 def _stack(insts):
@@ -116,9 +152,12 @@ def main(argv=None):
     em = Emitter()
     solvers = {"exact": jax.jit(solve_qp_core), "admm": jax.jit(solve_qp_admm_core)}
     vsolvers = {k: jax.jit(jax.vmap(f)) for k, f in (("exact", solve_qp_core), ("admm", solve_qp_admm_core))}
-    for size, Np, box in SIZES[:1] if args.smoke else SIZES:
+    for size, Np, box in [SIZES[0], SIZES[-1]] if args.smoke else SIZES:
         rng = np.random.default_rng(args.seed)
-        insts = [mpc_qp(rng, Np=Np, box_only=box) for _ in range(max(n_inst, batch))]
+        if Np is None:  # the paper's problem
+            insts = droop_qps(max(n_inst, batch), args.seed)
+        else:
+            insts = [mpc_qp(rng, Np=Np, box_only=box) for _ in range(max(n_inst, batch))]
         n, m = insts[0][0].shape[0], insts[0][2].shape[0]
         # single solves
         sols, times, compile_s = {}, {}, {}
