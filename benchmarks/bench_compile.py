@@ -120,13 +120,16 @@ def main():
     for c in sims:
         vals = []
         for _ in range(repeats):
+            env = dict(os.environ, LRMPC_CACHE_DIR="off")
+            if args.tree:
+                env["PYTHONPATH"] = os.path.abspath(args.tree)
             p = subprocess.run([sys.executable, "-c", FIRST_SIMULATE, c, str(steps)], capture_output=True, text=True,
-                               timeout=900, env=dict(os.environ, LRMPC_CACHE_DIR="off"))
+                               timeout=900, env=env, cwd=args.tree or None)
             if p.returncode:
                 raise RuntimeError(p.stderr[-3000:])
             vals.append(json.loads(p.stdout.strip().splitlines()[-1]))
         em.emit("first_simulate", [v["first_simulate_s"] for v in vals], controller=c, implementation="jax", unit="s",
-                steps=steps, import_s=float(np.median([v["import_s"] for v in vals])))
+                steps=steps, tree=args.tree or ".", import_s=float(np.median([v["import_s"] for v in vals])))
 
 
 if __name__ == "__main__":
