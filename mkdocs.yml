@@ -82,6 +82,7 @@ nav:
       - Tuning V and W by gradient: how-to/tuning.md
       - Offset-free tracking (integral action): how-to/integral-action.md
       - Soft sensor (EKF): how-to/ekf.md
+      - Time to first result (compilation): how-to/compile-time.md
   - Results: results.md
   - CSTR case study: cstr.md
   - Notebooks:
