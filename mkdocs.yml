@@ -83,8 +83,10 @@ nav:
       - Offset-free tracking (integral action): how-to/integral-action.md
       - Soft sensor (EKF): how-to/ekf.md
       - Time to first result (compilation): how-to/compile-time.md
+      - Running on a cluster (several processes): how-to/cluster.md
   - Results: results.md
   - CSTR case study: cstr.md
+  - Against do-mpc and CasADi/IPOPT: peers.md
   - Notebooks:
       - Reproducing the paper: notebooks/01_reproduce_paper.ipynb
       - Vectorised Monte-Carlo: notebooks/02_monte_carlo.ipynb
