@@ -84,6 +84,7 @@ nav:
       - Soft sensor (EKF): how-to/ekf.md
       - Time to first result (compilation): how-to/compile-time.md
       - Running on a cluster (several processes): how-to/cluster.md
+      - Faults, plant health, adaptive plant: how-to/faults.md
   - Results: results.md
   - CSTR case study: cstr.md
   - Against do-mpc and CasADi/IPOPT: peers.md

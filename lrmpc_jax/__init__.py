@@ -18,6 +18,7 @@ _jax.config.update("jax_enable_x64", True)
 __version__ = "0.2.0"
 
 from . import _results as RESULTS
+from . import distributed, study
 from .cases.droop import (
     CASE1_D_REF,
     DROOP,
@@ -35,18 +36,20 @@ from .controllers.lrmpc import LRMPC, LRMPCSolution
 from .controllers.nmpc import NMPC, NMPCSolution
 from .controllers.rnmpc import RNMPC, RNMPCSolution
 from .estimate import EKF, EKFState
+from .faults import ActuatorFaults, FaultFlags, MeasurementFaults
 from .integrate import predict, rk4_step, step_sample
 from .model import Model
 from .montecarlo import MonteCarloResult, draw_parameters, monte_carlo, summarize
 from .problem import Problem, growth_extremes, make_problem
 from .sensitivity import linearize
-from .simulate import Trajectory, simulate
+from .simulate import PLANT_MESSAGES, Trajectory, simulate
 from .solvers.linesearch import GoldenResult, golden_section
 from .solvers.qp import QPSolution, solve_box_qp
 from .solvers.rrls import RRLSSolution, rrls, rrls_lower_level
 from .tuning import TuneResult, closed_loop_objective, tune
 
 __all__ = [
+    "ActuatorFaults", "FaultFlags", "MeasurementFaults", "PLANT_MESSAGES", "distributed", "study",
     "CASE1_D_REF", "DROOP", "EKF", "EKFState", "GoldenResult", "LRMPC", "LRMPCSolution", "Model",
     "MonteCarloResult", "NMPC", "NMPCSolution", "Controller", "Problem", "QPSolution", "RESULTS", "RNMPC",
     "RNMPCSolution", "RRLSSolution", "TuneResult", "Trajectory", "case1_references", "case2_references",

@@ -4,6 +4,12 @@
 ``n_sub = Ts/Td`` RK4 steps of size Td with u held constant. ``predict``
 rolls g over the horizon with ``lax.scan`` and returns the predicted outputs
 Y = [y_{k+1}, ..., y_{k+Np}].
+
+The closed-loop *plant* integrates with :func:`step_sample` too (the paper's
+plant; :func:`~lrmpc_jax.simulate.simulate` estimates its error, see
+``Trajectory.plant_err``) or with :func:`adaptive_sample`, an implicit ESDIRK
+solver (``diffrax.Kvaerno5``) with error control over one sample. The
+controllers' prediction model is always the RK4.
 """
 
 from __future__ import annotations
@@ -11,9 +17,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Optional
 
+import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["UNROLL", "rk4_step", "step_sample", "rollout", "predict"]
+__all__ = ["UNROLL", "rk4_step", "step_sample", "adaptive_sample", "rollout", "predict"]
 
 #: how many RK4 steps the inner loop unrolls (speed/compile-time trade-off).
 UNROLL = 1  # measured fastest on XLA:CPU (unrolling 5-50 was 5-60x slower)
@@ -84,3 +91,45 @@ def predict(prob, x, u_seq, theta=None, w=None):
     theta = prob.theta_nom if theta is None else theta
     w = prob.w if w is None else w
     return rollout(prob.model, x, u_seq, w, theta, prob.Td, prob.n_sub)[1]
+
+
+def adaptive_sample(rhs: Callable, x, u, w, theta, t0, Ts, *, light: Optional[Callable] = None,
+                    rtol=1e-8, atol=1e-10, max_steps: int = 4096, dt0=None):
+    """One sample of the plant with an implicit adaptive solver (input held).
+
+    ``diffrax.Kvaerno5`` (an L-stable ESDIRK method of order 5 with an embedded
+    error estimate) under a ``diffrax.PIDController(rtol, atol)`` from ``t0`` to
+    ``t0 + Ts``; with ``light`` the last exogenous input is ``light(t)`` at every
+    stage time. It never raises (``throw=False``): the solver's result is returned
+    as a code, so the simulator records it per sample. jit- and vmap-able.
+
+    Args:
+        rhs, x, u, w, theta: as in :func:`step_sample`.
+        t0, Ts: start time and length of the sample.
+        light: optional ``light(t) -> I``.
+        rtol, atol: the error controller's tolerances (traced).
+        max_steps: step limit per sample (static).
+        dt0: initial step (default ``Ts / 50``).
+
+    Returns:
+        (x_next [nx], code int32, n_steps int32): ``code`` 0 success, 1 the step limit
+        was reached, 2 any other solver failure (the step size or the implicit
+        stage solves failed); ``n_steps`` the steps the solver took.
+    """
+    import diffrax  # the adaptive plant only: keeps diffrax off the import path of the default loop
+
+    if light is None:
+        def f(t, x_, args):
+            return rhs(x_, u, w, theta)
+    else:
+        def f(t, x_, args):
+            return rhs(x_, u, w.at[-1].set(light(t)), theta)
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(f), diffrax.Kvaerno5(), t0, t0 + Ts, Ts / 50.0 if dt0 is None else dt0, x,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol), max_steps=max_steps, throw=False,
+        saveat=diffrax.SaveAt(t1=True))
+    ok = sol.result == diffrax.RESULTS.successful
+    steps_hit = sol.result == diffrax.RESULTS.max_steps_reached
+    code = jnp.where(ok, 0, jnp.where(steps_hit, 1, 2)).astype(jnp.int32)
+    return sol.ys[-1], code, jnp.asarray(sol.stats["num_steps"], jnp.int32)

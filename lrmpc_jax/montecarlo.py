@@ -18,7 +18,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _checks
-from .simulate import _as_sequence, check_estimator, check_integral_gain, simulate_core
+from .faults import check_faults
+from .simulate import _as_sequence, check_estimator, check_integral_gain, check_plant, simulate_core
 
 __all__ = ["AUTO_CHUNK", "MonteCarloResult", "draw_parameters", "noise_keys", "default_references", "monte_carlo",
     "summarize"]
@@ -33,8 +34,9 @@ class MonteCarloResult(NamedTuple):
     leading run axis, plus the plant draws and per-run summaries.
 
     Attributes:
-        t, x, u, y, y_ref, u_ref, error, info, y_ref_shift, x_seen: as in ``Trajectory``, shape
-            [n_runs, ...].
+        t: [n_runs, steps + 1] sample times; likewise ``x, u, y, y_ref, u_ref, error, info,
+            y_ref_shift, x_seen, u_cmd, y_used, flags, plant_ok, plant_err, plant_status``: the
+            :class:`~lrmpc_jax.simulate.Trajectory` fields with a leading run axis [n_runs, ...].
         theta: [n_runs, ntheta] plant parameters of each run.
         mean_error: [n_runs] mean over the run of output - reference ([n_runs, ny] for
             several outputs, per output).
@@ -42,6 +44,9 @@ class MonteCarloResult(NamedTuple):
         max_abs_error: [n_runs] max |output - reference| (per output likewise).
         failures: [n_runs] samples whose solve did not converge.
         fallbacks: [n_runs] samples where the safe fallback input was applied.
+        unhealthy: [n_runs] plant samples that were not healthy (``~plant_ok``: non-finite,
+            non-physical, or the adaptive plant's solver failed).
+        healthy: [n_runs] bool, ``unhealthy == 0``.
     """
 
     t: Any
@@ -54,12 +59,20 @@ class MonteCarloResult(NamedTuple):
     info: Any
     y_ref_shift: Any
     x_seen: Any
+    u_cmd: Any
+    y_used: Any
+    flags: Any
+    plant_ok: Any
+    plant_err: Any
+    plant_status: Any
     theta: Any
     mean_error: Any
     rms_error: Any
     max_abs_error: Any
     failures: Any
     fallbacks: Any
+    unhealthy: Any
+    healthy: Any
 
 
 def draw_parameters(prob, key, n_runs: int, spread: float = 0.3):
@@ -74,20 +87,22 @@ def noise_keys(key, n_runs: int):
 
 
 def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fallback, integral_gain=0.0,
-               estimator=None):
+               estimator=None, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000, faults=(None, None)):
     def one(theta, k):
         tr = simulate_core(ctrl, x0, u_ref, y_ref, theta, k, noise_std, steps=steps, light=light, fallback=fallback,
-                           integral_gain=integral_gain, estimator=estimator)
+                           integral_gain=integral_gain, estimator=estimator, plant=plant, plant_tol=plant_tol,
+                           plant_max_steps=plant_max_steps, faults=faults)
         e = tr.error
+        unhealthy = jnp.sum(~tr.plant_ok)
         return MonteCarloResult(
             *tr, theta=theta, mean_error=jnp.mean(e, axis=0), rms_error=jnp.sqrt(jnp.mean(e * e, axis=0)),
             max_abs_error=jnp.max(jnp.abs(e), axis=0), failures=jnp.sum(~tr.info.converged),
-            fallbacks=jnp.sum(tr.info.fallback))
+            fallbacks=jnp.sum(tr.info.fallback), unhealthy=unhealthy, healthy=unhealthy == 0)
 
     return jax.vmap(one)(thetas, keys)
 
 
-_run_batch_jit = jax.jit(_run_batch, static_argnames=("steps", "light", "fallback"))
+_run_batch_jit = jax.jit(_run_batch, static_argnames=("steps", "light", "fallback", "plant", "plant_max_steps"))
 
 
 _REF_CACHE: dict = {}
@@ -115,14 +130,26 @@ def default_references(prob, steps: int):
 
 
 def _mesh():
+    """1-D mesh ``"runs"`` over ``jax.devices()`` -- every device of EVERY process under
+    ``jax.distributed`` (see :mod:`lrmpc_jax.distributed`) -- or None with one device."""
     devs = jax.devices()
     return Mesh(np.array(devs), ("runs",)) if len(devs) > 1 else None
+
+
+#: ``monte_carlo(..., gather="summary")`` drops these (per-sample) fields; the others are per-run summaries
+def _trajectory_fields():
+    from .simulate import Trajectory
+
+    return tuple(f for f in Trajectory._fields if f in MonteCarloResult._fields)
 
 
 def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs: int = 100, spread: float = 0.3,
                 thetas=None, *, x0=None, u_ref=None, y_ref=None, steps: int = 144, light=None,
                 noise_std=0.1, fallback: str = "nonfinite", chunk_size: Union[int, str, None] = "auto",
-                integral_gain=0.0, estimator=None):
+                integral_gain=0.0, estimator=None, plant: str = "rk4", plant_rtol=1e-8, plant_atol=1e-10,
+                plant_max_steps: int = 2000, measurement_faults=None, actuator_faults=None,
+                gather: str = "all", out=None, resume: bool = False,
+                progress=None):
     """Run ``n_runs`` closed loops in one jitted, vmapped call.
 
     Args:
@@ -136,12 +163,31 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             the problem's own default references, ``prob.references``).
         steps, light, noise_std, fallback, integral_gain, estimator: as in
             :func:`~lrmpc_jax.simulate.simulate` (one estimator for every run).
+        plant, plant_rtol, plant_atol, plant_max_steps: the plant integrator, as in
+            :func:`~lrmpc_jax.simulate.simulate`.
+        measurement_faults, actuator_faults: fault specs (:mod:`lrmpc_jax.faults`), one
+            for every run; the random faults are drawn from each run's noise key.
         chunk_size: number of runs per jitted call: ``"auto"`` (default) runs up to
             ``AUTO_CHUNK`` = 250 runs in one call and larger studies in 250-run chunks:
             bounded memory and better cache use (the measurements behind the
             default are in the README's performance section); ``None``
             forces one call; an integer sets the chunk. Every chunk has the same
             shape (the last is padded), so it compiles once.
+        gather: ``"all"`` (default) returns every field; ``"summary"`` returns only
+            ``theta`` and the per-run summaries (the per-sample trajectory fields, those of
+            :class:`~lrmpc_jax.simulate.Trajectory`, are None): each chunk's trajectories are
+            dropped as soon as it is done, and under several processes never gathered.
+        out: a folder: run as a resumable study (:mod:`lrmpc_jax.study`): every finished
+            chunk is written there atomically, with a manifest of the settings.
+        resume: with ``out``, skip the chunks already in ``out`` (the manifest must match:
+            same controller, key, draws and settings; else ValueError naming the field).
+        progress: progress bar over the chunks of a study (default: on with ``out``).
+
+    Several processes (``jax.distributed``, see :mod:`lrmpc_jax.distributed`): call it on
+    every process with the same arguments; the runs are sharded over the devices of all
+    processes, each computes its share, and every process gets the whole result (gathered
+    chunk by chunk with an all-gather; the fields are then NumPy arrays). The numbers are
+    those of a one-process run on the same key/thetas.
 
     Returns:
         :class:`MonteCarloResult` (or a list/dict of them).
@@ -153,16 +199,20 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         >>> mc.x.shape, mc.mean_error.shape
         ((2, 4, 3), (2,))
     """
+    mine = dict(plant=plant, plant_rtol=plant_rtol, plant_atol=plant_atol, plant_max_steps=plant_max_steps,
+                measurement_faults=measurement_faults, actuator_faults=actuator_faults)
     if isinstance(ctrl, Mapping):
         return {k: monte_carlo(c, key, n_runs, spread, thetas, x0=x0, u_ref=u_ref, y_ref=y_ref, steps=steps,
                                light=light, noise_std=noise_std, fallback=fallback, chunk_size=chunk_size,
-                               integral_gain=integral_gain, estimator=estimator)
+                               integral_gain=integral_gain, estimator=estimator, gather=gather, **mine,
+                               out=None if out is None else f"{out}/{k}", resume=resume, progress=progress)
                 for k, c in ctrl.items()}
     if isinstance(ctrl, (list, tuple)):
         return [monte_carlo(c, key, n_runs, spread, thetas, x0=x0, u_ref=u_ref, y_ref=y_ref, steps=steps,
                             light=light, noise_std=noise_std, fallback=fallback, chunk_size=chunk_size,
-                            integral_gain=integral_gain, estimator=estimator)
-                for c in ctrl]
+                            integral_gain=integral_gain, estimator=estimator, gather=gather, **mine,
+                            out=None if out is None else f"{out}/{i}", resume=resume, progress=progress)
+                for i, c in enumerate(ctrl)]
     prob = ctrl.prob
     if not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ValueError(f"`steps` must be an integer >= 1, got {steps!r}")
@@ -197,6 +247,13 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
     check_integral_gain(integral_gain)
     check_estimator(estimator, prob)
     integral_gain = jnp.asarray(integral_gain, jnp.float64)
+    plant_max_steps = check_plant(plant, plant_rtol, plant_atol, plant_max_steps)
+    mf, af = check_faults(measurement_faults, actuator_faults, prob)
+    plant_kw = {} if plant == "rk4" else dict(plant=plant, plant_tol=(jnp.asarray(plant_rtol, jnp.float64),
+                                                                     jnp.asarray(plant_atol, jnp.float64)),
+                                              plant_max_steps=plant_max_steps)
+    if mf is not None or af is not None:
+        plant_kw.update(faults=(mf, af))
 
     mesh = _mesh()
     if isinstance(chunk_size, str):
@@ -209,41 +266,105 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
             raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
         chunk = int(chunk_size)
+    if gather not in ("all", "summary"):
+        raise ValueError(f"`gather` must be 'all' or 'summary', got {gather!r}")
+    from . import distributed
+
+    multi = distributed.is_multiprocess()
+    drop = {f: None for f in _trajectory_fields()} if gather == "summary" else {}
+    study_chunk = chunk  # a study's chunk layout does not depend on the device count
     if mesh is not None:
         nd = mesh.devices.size
         chunk = -(-chunk // nd) * nd  # a multiple of the device count
-    pieces = []
-    for start in range(0, n, chunk):
-        th = thetas[start:start + chunk]
-        ks = keys[start:start + chunk]
+
+    def run_chunk(start, stop):
+        """Runs [start, stop) in one call of ``chunk`` runs (padded with copies of the last
+        run: one shape, one compilation); the padded global result and the count m."""
+        th = thetas[start:stop]
+        ks = keys[start:stop]
         m = th.shape[0]
         pad = chunk - m
-        if pad:  # keep one shape per call (compile once): pad with copies of the last run
+        if pad:
             th = jnp.concatenate([th, jnp.repeat(th[-1:], pad, axis=0)])
             ks = jnp.concatenate([ks, jnp.repeat(ks[-1:], pad, axis=0)])
-        if mesh is not None:
+        if multi:  # every process holds the same draws; each puts only its rows on its devices
+            th = distributed.shard_batch(th, mesh)
+            ks = distributed.shard_batch(ks, mesh)
+        elif mesh is not None:
             sh = NamedSharding(mesh, PartitionSpec("runs"))
             th = jax.device_put(th, sh)
             ks = jax.device_put(ks, sh)
-        out = _run_batch_jit(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain,
-                             estimator)
-        pieces.append(jax.tree_util.tree_map(lambda a, m=m: a[:m], out) if pad else out)
+        res = _run_batch_jit(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain,
+                             estimator, **plant_kw)
+        return (res._replace(**drop) if drop else res), m
+
+    if out is not None:
+        from . import study
+
+        def structure():
+            th = jax.ShapeDtypeStruct((chunk,) + thetas.shape[1:], thetas.dtype)
+            ks = jax.ShapeDtypeStruct((chunk,) + keys.shape[1:], keys.dtype)
+            res = _run_batch_jit.eval_shape(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback,
+                                            integral_gain, estimator, **plant_kw)  # traced once, with the call
+            return res._replace(**drop) if drop else res
+
+        settings = dict(spread=None if spread is None else float(spread), steps=int(steps), noise_std=noise_std,
+                        fallback=fallback, integral_gain=integral_gain, light=light, estimator=estimator,
+                        x0=x0, u_ref=u_ref, y_ref=y_ref, gather=gather, plant_and_faults=plant_kw)
+        return study.run_study(out, run_chunk, structure, ctrl=ctrl, key=key, thetas=thetas, n_runs=n,
+                               chunk=study_chunk, settings=settings, resume=resume,
+                               progress=True if progress is None else bool(progress),
+                               as_jax=not multi)
+    pieces = []
+    for start in range(0, n, chunk):
+        res, m = run_chunk(start, start + chunk)
+        if multi:  # every process gets the whole chunk (an all-gather), as NumPy arrays
+            pieces.append(jax.tree_util.tree_map(lambda a, m=m: a[:m], distributed.gather(res)))
+        else:
+            pieces.append(jax.tree_util.tree_map(lambda a, m=m: a[:m], res) if m < chunk else res)
     if len(pieces) == 1:
         return pieces[0]
-    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *pieces)
+    cat = np.concatenate if multi else jnp.concatenate
+    return jax.tree_util.tree_map(lambda *a: cat(a), *pieces)
 
 
-def summarize(mc: MonteCarloResult) -> dict:
-    """Across-run statistics of a :class:`MonteCarloResult` as plain floats (for tables/JSON)."""
-    me = np.asarray(mc.mean_error)
+def summarize(mc: MonteCarloResult, exclude_unhealthy: bool = True) -> dict:
+    """Across-run statistics of a :class:`MonteCarloResult` as plain floats (for tables/JSON).
+
+    Plant health: a run whose plant went non-finite or non-physical (or whose adaptive
+    plant solver failed) at any sample is *unhealthy* (``mc.healthy`` False); its
+    tracking error measures an integration failure, not the controller. With
+    ``exclude_unhealthy=True`` (default) the error statistics (``mean_of_mean_error``,
+    ``std_of_mean_error``, ``mean_abs_error``, ``mean_rms_error``, ``max_abs_error``) are
+    over the healthy runs only (NaN when there are none) and ``runs_in_statistics`` says
+    how many; ``unhealthy_runs`` and ``unhealthy_samples`` are always reported. The solve
+    counts (``failed_solves``, ``fallbacks``, ``total_solves``) and ``n_runs`` cover every
+    run. When every run is healthy the statistics are those of all runs. A result gathered
+    with ``gather="summary"`` (no trajectories) has no ``mean_abs_error`` (NaN) and no
+    ``total_solves`` (None).
+    """
+    me_all = np.asarray(mc.mean_error)
+    n = int(me_all.shape[0])
+    healthy = getattr(mc, "healthy", None)
+    healthy = np.ones(n, bool) if healthy is None else np.asarray(healthy, bool).reshape(n)
+    unhealthy = getattr(mc, "unhealthy", None)
+    unhealthy = np.zeros(n, int) if unhealthy is None else np.asarray(unhealthy).reshape(n)
+    sel = healthy if exclude_unhealthy else np.ones(n, bool)
+    m = int(sel.sum())
+    me = me_all[sel]
+    nan = float("nan")
+    e = None if mc.error is None else np.asarray(mc.error)[sel]
     return {
-        "n_runs": int(me.shape[0]),
-        "mean_of_mean_error": float(me.mean()),
-        "std_of_mean_error": float(me.std(ddof=1)) if me.shape[0] > 1 else 0.0,
-        "mean_abs_error": float(np.mean(np.abs(np.asarray(mc.error)))),
-        "mean_rms_error": float(np.asarray(mc.rms_error).mean()),
-        "max_abs_error": float(np.asarray(mc.max_abs_error).max()),
+        "n_runs": n,
+        "mean_of_mean_error": float(me.mean()) if m else nan,
+        "std_of_mean_error": float(me.std(ddof=1)) if m > 1 else (0.0 if m == 1 else nan),
+        "mean_abs_error": nan if e is None or not m else float(np.mean(np.abs(e))),
+        "mean_rms_error": float(np.asarray(mc.rms_error)[sel].mean()) if m else nan,
+        "max_abs_error": float(np.asarray(mc.max_abs_error)[sel].max()) if m else nan,
         "failed_solves": int(np.asarray(mc.failures).sum()),
         "fallbacks": int(np.asarray(mc.fallbacks).sum()),
-        "total_solves": int(np.asarray(mc.u).size),
+        "total_solves": None if mc.u is None else int(np.prod(np.shape(mc.u)[:2])),  # runs x samples
+        "unhealthy_runs": int((~healthy).sum()),
+        "unhealthy_samples": int(unhealthy.sum()),
+        "runs_in_statistics": m,
     }

@@ -92,15 +92,24 @@ def with_weights(ctrl, V, W):
 
 
 def closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_ref, y_ref, *, steps: int, rho=0.0, noise_std=0.1,
-                          light=None):
-    """Mean over runs of the closed-loop tracking cost (differentiable in V, W)."""
+                          light=None, run_weights=None):
+    """Mean over runs of the closed-loop tracking cost (differentiable in V, W).
+
+    ``thetas``/``keys`` may be global arrays sharded over the runs (several devices or
+    processes, see :mod:`lrmpc_jax.distributed`): the mean, and so the gradient, is then
+    over all runs of all processes (XLA all-reduces it). ``run_weights`` ([n_runs], 0 or 1):
+    the weighted mean, with weight-0 (padding) runs left out exactly.
+    """
     c = with_weights(ctrl, V, W)
 
     def one(theta, k):
         tr = simulate_core(c, x0, u_ref, y_ref, theta, k, noise_std, steps=steps, light=light)
         return jnp.mean(tr.error ** 2) + rho * jnp.mean((tr.u - tr.u_ref) ** 2)
 
-    return jnp.mean(jax.vmap(one)(thetas, keys))
+    costs = jax.vmap(one)(thetas, keys)
+    if run_weights is None:
+        return jnp.mean(costs)
+    return jnp.sum(jnp.where(run_weights > 0, run_weights * costs, 0.0)) / jnp.sum(run_weights)
 
 
 def _check_differentiable(ctrl):
@@ -112,13 +121,59 @@ def _check_differentiable(ctrl):
                          "False; RNMPC's min-max solutions are non-smooth): tune NMPC or LRMPC")
 
 
-def _objective_impl(params, ctrl, thetas, keys, x0, u_ref, y_ref, rho, noise_std, *, steps, parametrization, light):
+def _objective_impl(params, ctrl, thetas, keys, x0, u_ref, y_ref, rho, noise_std, run_weights=None, *, steps,
+                    parametrization, light, mesh=None):
     V, W = weights_from_params(params, ctrl.prob.Np, parametrization)
-    return closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_ref, y_ref, steps=steps, rho=rho,
-                                 noise_std=noise_std, light=light)
+    if mesh is None:
+        return closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_ref, y_ref, steps=steps, rho=rho,
+                                     noise_std=noise_std, light=light, run_weights=run_weights)
+    # runs sharded over the devices of every process: each device runs the one-device program on its
+    # runs (shard_map; letting the SPMD partitioner split the closed loop's backward pass instead took
+    # minutes to compile) and the weighted sums are all-reduced (psum): a mean over ALL runs.
+    # check_vma=False: the solvers' loops start their carries from constants (device-invariant) that
+    # the body makes device-varying; without the check, shard_map's transpose still psums the
+    # cotangents of the replicated inputs (the gradient over all devices, tested against one device)
+    from jax.sharding import PartitionSpec as P
+
+    ax = mesh.axis_names[0]
+
+    def local(c, th, ks, w, x0, u_ref, y_ref, rho, noise_std):
+        n = jnp.sum(w)
+        part = closed_loop_objective(c, c.prob.V, c.prob.W, th, ks, x0, u_ref, y_ref, steps=steps, rho=rho,
+                                     noise_std=noise_std, light=light, run_weights=jnp.where(n > 0, w, 1.0))
+        return jax.lax.psum(jnp.where(n > 0, part * n, 0.0), ax), jax.lax.psum(n, ax)
+
+    c = with_weights(ctrl, V, W)
+    total, count = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(ax), P(ax), P(ax), P(), P(), P(), P(), P()),
+                                 out_specs=(P(), P()), check_vma=False)(c, thetas, keys, run_weights, x0, u_ref, y_ref,
+                                                                        rho, noise_std)
+    return total / count
 
 
-_STATIC = ("steps", "parametrization", "light")
+def _shard_runs(thetas, keys):
+    """With several devices (of one or several processes): the draws sharded over all of
+    them (padded to a multiple of the device count with weight-0 copies of the last run),
+    so each device computes its share and the mean/gradient is all-reduced; else as given."""
+    from . import distributed
+    from .montecarlo import _mesh
+
+    mesh = _mesh()
+    if mesh is None:
+        return thetas, keys, None, None
+    n, nd = thetas.shape[0], mesh.devices.size
+    pad = -n % nd
+    w = np.concatenate([np.ones(n), np.zeros(pad)])
+    if pad:
+        thetas = jnp.concatenate([thetas, jnp.repeat(thetas[-1:], pad, axis=0)])
+        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
+    if distributed.is_multiprocess():
+        return (distributed.shard_batch(thetas, mesh), distributed.shard_batch(keys, mesh),
+                distributed.shard_batch(w, mesh), mesh)
+    sh = distributed.run_sharding(mesh)
+    return jax.device_put(thetas, sh), jax.device_put(keys, sh), jax.device_put(jnp.asarray(w), sh), mesh
+
+
+_STATIC = ("steps", "parametrization", "light", "mesh")
 _objective = jax.jit(_objective_impl, static_argnames=_STATIC)
 _objective_vg = jax.jit(jax.value_and_grad(_objective_impl), static_argnames=_STATIC)
 
@@ -129,7 +184,9 @@ def make_objective(ctrl, key, *, n_runs=8, steps=144, spread=0.3, rho=0.0, noise
 
     The draws are arguments of one module-level jitted function (not constants baked
     into a closure), so train and held-out objectives with the same number of runs
-    share one compilation.
+    share one compilation. With several devices or processes (``jax.distributed``) the
+    runs are sharded over all of them and the loss and gradient are over all runs of all
+    processes (the same on every process).
     """
     _check_differentiable(ctrl)
     prob = ctrl.prob
@@ -137,15 +194,17 @@ def make_objective(ctrl, key, *, n_runs=8, steps=144, spread=0.3, rho=0.0, noise
     thetas = draw_parameters(prob, key, n_runs, spread)
     keys = noise_keys(key, n_runs)
     ref = default_references(prob, steps) if references is None else references
+    thetas, keys, run_weights, mesh = _shard_runs(thetas, keys)
     args = (ctrl, thetas, keys, prob.x0, jnp.asarray(ref[0]), jnp.asarray(ref[1]), jnp.asarray(rho, jnp.float64),
-            jnp.asarray(noise_std, jnp.float64))
-    kw = dict(steps=steps, parametrization=parametrization, light=light)
+            jnp.asarray(noise_std, jnp.float64), run_weights)
+    kw = dict(steps=steps, parametrization=parametrization, light=light, mesh=mesh)
+    from .distributed import to_local
 
-    def loss(params):
-        return _objective(params, *args, **kw)
+    def loss(params):  # to_local: under several processes, the replicated value as a local array
+        return to_local(_objective(params, *args, **kw))
 
     def value_and_grad(params):
-        return _objective_vg(params, *args, **kw)
+        return to_local(_objective_vg(params, *args, **kw))
 
     return loss, value_and_grad
 

@@ -92,34 +92,54 @@ def _cmd_montecarlo(args):
 
     from .report import markdown_table
 
+    main_process = _init_distributed(args)  # before anything touches a device
     prob = lj.paper_problem()
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     ctrls = {n: make_controller(n, prob) for n in names}
     light = lj.day_night_light if args.light == "day-night" else None
-    os.makedirs(args.out, exist_ok=True)
+    if main_process:
+        os.makedirs(args.out, exist_ok=True)
     key = jax.random.PRNGKey(args.seed)
     results, summary = {}, {"settings": vars(args).copy()}
     summary["settings"].pop("func", None)
-    for n in tqdm(names, desc="monte-carlo", unit="controller"):
+    for n in tqdm(names, desc="monte-carlo", unit="controller", disable=not main_process):
         t0 = time.perf_counter()
+        study = os.path.join(args.out, "study", n)
+        if not args.resume and main_process and os.path.isdir(study):
+            import shutil
+
+            shutil.rmtree(study)  # a fresh study (--resume continues it instead)
+        if not args.resume and jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("lrmpc montecarlo: study folder cleared")
         r = lj.monte_carlo(ctrls[n], key, n_runs=args.runs, spread=args.spread, steps=args.steps, light=light,
                            noise_std=args.noise, chunk_size="auto" if args.chunk_size is None else args.chunk_size,
-                           integral_gain=args.integral_gain)
+                           integral_gain=args.integral_gain, out=study, resume=args.resume,
+                           progress=main_process)
         jax.block_until_ready(r)
         results[n] = jax.device_get(r)
         summary[n] = lj.summarize(results[n]) | {"wall_time_s_incl_compile": time.perf_counter() - t0}
+    if not main_process:
+        return
+    summary["settings"]["processes"] = jax.process_count()
+    summary["settings"]["devices"] = len(jax.devices())
     with open(os.path.join(args.out, "montecarlo_runs.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["controller", "run"] + list(prob.model.theta_names) + ["mean_error", "rms_error", "max_abs_error",
-                                                                         "failed_solves", "fallbacks"])
+                                                                         "failed_solves", "fallbacks",
+                                                                         "unhealthy_plant_samples"])
         for n, r in results.items():
             for i in range(r.theta.shape[0]):
                 w.writerow([n, i, *np.asarray(r.theta[i]).tolist(), float(r.mean_error[i]), float(r.rms_error[i]),
-                            float(r.max_abs_error[i]), int(r.failures[i]), int(r.fallbacks[i])])
+                            float(r.max_abs_error[i]), int(r.failures[i]), int(r.fallbacks[i]),
+                            int(r.unhealthy[i])])
     table = markdown_table(
-        ["controller", "runs", "mean of mean(e)", "std of mean(e)", "mean RMS", "max abs", "failed solves", "time [s]"],
+        ["controller", "runs", "mean of mean(e)", "std of mean(e)", "mean RMS", "max abs", "failed solves",
+         "unhealthy plant runs (samples)", "time [s]"],
         [[n, s["n_runs"], s["mean_of_mean_error"], s["std_of_mean_error"], s["mean_rms_error"], s["max_abs_error"],
-          f"{s['failed_solves']} / {s['total_solves']}", f"{s['wall_time_s_incl_compile']:.2f}"]
+          f"{s['failed_solves']} / {s['total_solves']}", f"{s['unhealthy_runs']} ({s['unhealthy_samples']})",
+          f"{s['wall_time_s_incl_compile']:.2f}"]
          for n, s in ((n, summary[n]) for n in names)])
     with open(os.path.join(args.out, "montecarlo.md"), "w") as f:
         f.write(table + "\n")
@@ -139,6 +159,11 @@ def _cmd_montecarlo(args):
     fig.tight_layout()
     fig.savefig(os.path.join(args.out, "montecarlo.png"), dpi=120)
     print(table)
+    for n in names:
+        s = summary[n]
+        print(f"{n}: plant health: {s['unhealthy_runs']} of {s['n_runs']} runs unhealthy ({s['unhealthy_samples']} "
+              f"samples non-finite, non-physical or a plant-solver failure); error statistics over the "
+              f"{s['runs_in_statistics']} healthy runs")
     print(f"wrote montecarlo.md/.json/.png and montecarlo_runs.csv to {args.out}")
 
 
@@ -165,6 +190,28 @@ def _cmd_bench(args):
     print(f"wrote {md} and {jsonl}")
 
 
+def _add_distributed_args(p):
+    """--coordinator/--num-processes/--process-id (defaults: $LRMPC_COORDINATOR, ...)."""
+    g = p.add_argument_group("several processes (jax.distributed; one per host or GPU)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0 (default $LRMPC_COORDINATOR; none: one process)")
+    g.add_argument("--num-processes", type=int, default=None, help="number of processes ($LRMPC_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, default=None, help="this process, 0..N-1 ($LRMPC_PROCESS_ID)")
+    g.add_argument("--cluster-auto", action="store_true",
+                   help="let jax.distributed detect SLURM/Open MPI for what is not given")
+
+
+def _init_distributed(args) -> bool:
+    """Start jax.distributed when asked (flags or environment); True on the process that prints and writes."""
+    from lrmpc_jax import distributed
+
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id, auto=args.cluster_auto)
+    except ValueError as e:
+        raise SystemExit(f"lrmpc {args.cmd}: {e}") from None
+    return distributed.is_main_process()
+
+
 def _cmd_tune(args):
     import json
 
@@ -172,11 +219,15 @@ def _cmd_tune(args):
 
     import lrmpc_jax as lj
 
+    main_process = _init_distributed(args)  # before anything touches a device
     prob = lj.paper_problem()
     ctrl = make_controller(args.controller, prob)
     res = lj.tune(ctrl, jax.random.PRNGKey(args.seed), n_train=args.train, n_test=args.test, steps=args.steps,
                   iterations=args.iterations, learning_rate=args.lr, rho=args.rho,
-                  parametrization=args.parametrization, out=args.out)
+                  parametrization=args.parametrization, out=args.out if main_process else None,
+                  progress=main_process)
+    if not main_process:
+        return
     import numpy as np
 
     print(json.dumps({"train_before": res.train_before, "train_after": res.train_after,
@@ -228,7 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="runs per jitted call (default: auto, 250-run chunks above 250 runs)")
     m.add_argument("--integral-gain", type=float, default=0.0,
                    help="K_I (1/day) of the offset-free integral action (beyond the paper; default 0: off)")
-    m.add_argument("--out", default="results/montecarlo", help="output folder")
+    m.add_argument("--out", default="results/montecarlo",
+                   help="output folder; the runs are stored there chunk by chunk (study/<controller>/)")
+    m.add_argument("--resume", action="store_true",
+                   help="continue the studies in --out (same settings), computing only the missing chunks; "
+                        "without it they are started afresh")
+    _add_distributed_args(m)
     m.set_defaults(func=_cmd_montecarlo)
     t = sub.add_parser("tune", help="tune the V/W weights by gradient through the closed loop (optax Adam)")
     t.add_argument("--controller", default="lrmpc", choices=("nmpc", "lrmpc", "lrmpc-ellipsoid"))
@@ -241,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--parametrization", default="log-diag", choices=("log-diag", "cholesky"))
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", default="results/tune", help="output folder")
+    _add_distributed_args(t)
     t.set_defaults(func=_cmd_tune)
     return p
 
@@ -322,6 +379,10 @@ def _report_compiles(stats, args):
     import json
     import os
 
+    import jax
+
+    if jax.process_index() != 0:  # several processes (jax.distributed): process 0 reports
+        return
     snap = stats.snapshot()
     out = getattr(args, "out", None)
     if out and os.path.isdir(out):

@@ -137,6 +137,10 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     summary["table4_montecarlo"] = s3
     t4 = write_table(out, "table4_montecarlo", ["controller", "mean of mean(X-X_ref)", "std of mean(X-X_ref)",
                                                  "paper mean", "paper std", "failed solves", "solves"], rows4)
+    # plant health (summarize's unhealthy_runs / unhealthy_samples keys, also in summary.json)
+    t4 += "\n\nPlant health (RK4 plant): " + "; ".join(
+        f"{n}: {s['unhealthy_runs']} of {s['n_runs']} runs unhealthy ({s['unhealthy_samples']} samples)"
+        for n, s in s3.items()) + "."
 
     # ---------------- scenario 4: day/night light on the plant, model at I_opt, X_ref = 25
     bar.set_description(tasks[3])
