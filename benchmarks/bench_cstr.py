@@ -9,9 +9,10 @@ solution as in the loop (median / max after compilation, ms), for NMPC, RNMPC
 controller with the exact dual active-set QP and the NMPC also with ADMM (``qp="admm"``;
 the RNMPC too with ``--rnmpc-admm``). For
 the ADMM variants the closed loop is run too and its largest input difference
-from the exact one is reported. Then a vmapped batch of 40 LRMPC solves at 40
-states (the loop's states, perturbed) in one jitted call (40: see the note in ``main``). ``--smoke``: 6 samples,
-the NMPC loop only, a batch of 4 LRMPC solves.
+from the exact one is reported. Then a vmapped batch of 100 LRMPC solves at 100
+states (the loop's states, perturbed) in one jitted call (``--batch``), with the largest
+difference of its lanes from the single solves of the same states (``max_du_vs_single``,
+``same_status``). ``--smoke``: 6 samples, the NMPC loop only, a batch of 4 LRMPC solves.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def per_sample(ctrl, traj, u_ref, y_ref, Np, repeats=2):
 def main():
     ap = add_smoke(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--rnmpc-admm", action="store_true", help="also the 9-scenario RNMPC with ADMM (slow)")
+    ap.add_argument("--batch", type=int, default=None, help="size of the vmapped LRMPC batch (default 100; smoke 4)")
     args = ap.parse_args()
     em = Emitter(common=smoke_fields(args))
     steps = 6 if args.smoke else 50
@@ -73,9 +75,7 @@ def main():
                 mean_abs_error_Cb=float(np.mean(np.abs(X[1:, 1] - 0.6))), max_T_R=float(X[:, 2].max()),
                 failed=int(np.sum(~np.asarray(tr.info.converged))), **extra)
     # vmapped batch of LRMPC solves
-    # 40, not 100: a vmapped batch of 100 constrained LRMPC solves at these perturbed states takes
-    # minutes (a slow path under vmap that single solves of the same states do not show; open)
-    n_b = 4 if args.smoke else 40
+    n_b = args.batch if args.batch is not None else (4 if args.smoke else 100)
     tr = loops[("LRMPC", "exact") if ("LRMPC", "exact") in loops else ("NMPC", "exact")]
     rng = np.random.default_rng(0)
     base = np.asarray(tr.x[:-1])[rng.integers(0, steps, n_b)]
@@ -90,8 +90,12 @@ def main():
         t0 = time.perf_counter()
         out = block(f(xs))
         times.append(1e3 * (time.perf_counter() - t0))
+    g = jax.jit(lambda x: ctrl.solve_core(x, U, Y, None, warm, U[0]))
+    singles = [block(g(x)) for x in xs]
+    du = max(float(np.max(np.abs(np.asarray(s.u) - np.asarray(out.u[i])))) for i, s in enumerate(singles))
+    same = all(int(s.status) == int(out.status[i]) for i, s in enumerate(singles))
     em.emit("cstr_lrmpc_batch", times, controller="LRMPC", implementation="jax-exact", unit="ms", batch=n_b,
-            converged=int(np.sum(np.asarray(out.converged))))
+            converged=int(np.sum(np.asarray(out.converged))), max_du_vs_single=du, same_status=same)
 
 
 if __name__ == "__main__":

@@ -162,3 +162,41 @@ def test_soft_tightened_rows_equal_hard_when_feasible(prob):
         b = lj.LRMPC(soft).solve(x, u_ref, y_ref, u_prev=u_prev)
         assert bool(b.converged)
         np.testing.assert_allclose(np.asarray(a.u), np.asarray(b.u), atol=1e-6)
+
+
+def _lanes_equal_single(ctrl, xs, u_ref, y_ref, u_prev):
+    """A vmapped batch of constrained solves equals the single solves lane by lane."""
+    U, Y, up = jnp.asarray(u_ref), jnp.asarray(y_ref), jnp.asarray(u_prev)
+    warm = ctrl.init_warm(U)
+    one = lambda x: ctrl.solve_core(x, U, Y, None, warm, up)
+    out = jax.jit(jax.vmap(one))(jnp.asarray(xs))
+    g = jax.jit(one)
+    for i, x in enumerate(xs):
+        s = g(jnp.asarray(x))
+        np.testing.assert_allclose(np.asarray(out.u[i]), np.asarray(s.u), rtol=0, atol=1e-9)
+        assert abs(float(out.value[i]) - float(s.value)) <= 1e-9 * max(1.0, abs(float(s.value)))
+        assert int(out.status[i]) == int(s.status) and int(out.iterations[i]) == int(s.iterations)
+        assert bool(out.hard_case[i]) == bool(s.hard_case)
+    return out
+
+
+def test_vmapped_batch_equals_single_solves(prob):
+    # lanes in the hard case and lanes that run the lambda search side by side
+    x, u_ref, y_ref, u_prev = T.CON_CASES[0]
+    rng = np.random.default_rng(3)
+    xs = np.asarray(x) * (1.0 + 0.2 * rng.standard_normal((6, np.size(x))))
+    out = _lanes_equal_single(lj.LRMPC(prob), xs, u_ref, y_ref, u_prev)
+    assert np.all(np.isfinite(np.asarray(out.u)))
+
+
+@pytest.mark.slow  # one more compilation of the CSTR LRMPC (~30 s)
+def test_cstr_vmapped_batch_of_48_equals_single_solves():
+    # a batch above ~40 used to stall for minutes in jaxlib's batched LAPACK kernels
+    from lrmpc_jax.cases import cstr as cs
+
+    p = cs.cstr_problem()
+    u_ref, y_ref = (np.asarray(a) for a in p.references(p, 1))
+    rng = np.random.default_rng(0)
+    xs = np.asarray(p.x0) * (1.0 + 0.01 * rng.standard_normal((48, 4)))
+    out = _lanes_equal_single(lj.LRMPC(p), xs, u_ref[:p.Np], y_ref[:p.Np], u_ref[0])
+    assert np.all(np.asarray(out.status) == lj.RESULTS.SUCCESSFUL)

@@ -66,7 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import custom_batching, lax
-from jax.scipy.linalg import lu_factor, lu_solve, solve_triangular
+from jax.scipy.linalg import solve_triangular
 
 from .. import _checks
 from .. import _results as R_
@@ -167,10 +167,38 @@ def _kkt_active(P, q, C, d, act, k):
     dS = jnp.where(slot, d[idx], 0.0)
     K = jnp.block([[P, N], [N.T, -jnp.diag(jnp.where(slot, 0.0, 1.0))]])
     rhs = jnp.concatenate([-q, dS])
-    lu = lu_factor(K)
-    sol = lu_solve(lu, rhs)
-    sol = sol + lu_solve(lu, rhs - K @ sol)  # one step of iterative refinement
+    # the derivative is the implicit one, d sol = K^-1 (d rhs - dK sol) (custom_linear_solve);
+    # the factorisation runs lane by lane under vmap (see _lu_solve_refined)
+    sol = lax.custom_linear_solve(lambda v: K @ v, rhs, solve=lambda _, r: _lu_solve_seq(K, r),
+                                  transpose_solve=lambda _, r: _lu_solve_seq(K.T, r))
     return sol[:n], jnp.where(slot, sol[n:], 0.0)
+
+
+def _pivots_to_permutation(piv):
+    """The row permutation of LAPACK's pivots (the swaps i <-> piv[i] in turn), a loop unrolled by
+    16: ``lax.linalg.lu``'s plain loop costs more in per-iteration overhead than the factorisation."""
+    def swap(i, perm):
+        j = piv[i]
+        pi, pj = perm[i], perm[j]
+        return perm.at[j].set(pi).at[i].set(pj)
+
+    n = piv.shape[0]
+    return lax.fori_loop(0, n, swap, jnp.arange(n, dtype=piv.dtype), unroll=min(n, 16) or 1)
+
+
+def _lu_solve_refined(K, rhs):
+    """K^-1 rhs by LU with one step of iterative refinement (the row permutation built once,
+    ``lu_solve`` would rebuild it from the pivots by a loop at each of its two calls)."""
+    lu, piv, _ = lax.linalg.lu(K)
+    perm = _pivots_to_permutation(piv)
+
+    def lu_solve_(r):
+        x = r[perm][:, None]
+        x = lax.linalg.triangular_solve(lu, x, left_side=True, lower=True, unit_diagonal=True)
+        return lax.linalg.triangular_solve(lu, x, left_side=True, lower=False)[:, 0]
+
+    sol = lu_solve_(rhs)
+    return sol + lu_solve_(rhs - K @ sol)
 
 
 class _Search(NamedTuple):
@@ -203,6 +231,9 @@ def sequential_vmap(fun, batch_mode: str = "auto"):
 
     @f.def_vmap
     def _rule(axis_size, in_batched, *args):
+        if not any(jax.tree_util.tree_leaves(in_batched)):  # (the jvp of a vmapped call asks this)
+            out = f(*args)
+            return out, jax.tree_util.tree_map(lambda _: False, out)
         if batch_mode == "map" or jax.default_backend() == "cpu":
             full = tuple(a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, bt in zip(args, in_batched))
             out = lax.map(lambda xs: f(*xs), full)
@@ -213,13 +244,22 @@ def sequential_vmap(fun, batch_mode: str = "auto"):
     return f
 
 
+#: under vmap, one LU per lane (lax.map on CPU): jaxlib 0.10's batched LAPACK kernels (getrf, trsm)
+#: fan the batch out over XLA's intra-op thread pool and wait on it, which stalls (minutes) when
+#: several such calls run at once from the pool's own threads (a vmapped batch of ~40+ solves)
+_lu_solve_seq = sequential_vmap(_lu_solve_refined)
+
+
 def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12,
-                  batch_mode: str = "auto"):
+                  batch_mode: str = "auto", run=None):
     """Jit/vmap-friendly :func:`solve_qp` (no input checks); see the module docstring.
 
     ``A`` may have zero rows (box-only QP). ``maxiter`` defaults to ``3 (m + 2n) + 20``.
     ``batch_mode`` says how ``jax.vmap`` batches the active-set loop (see
     :func:`sequential_vmap`; default: lanes in sequence on CPU, in lock-step elsewhere).
+    ``run``: optional traced bool; ``False`` skips the active-set loop (the result is then
+    the unconstrained minimiser with ``converged = False``): for a lane whose result a
+    vmapped ``lax.cond`` (a ``select``) will discard anyway.
     """
     n = P.shape[0]
     m = A.shape[0]
@@ -228,8 +268,9 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     maxiter = 3 * M + 20 if maxiter is None else int(maxiter)
     sg = lax.stop_gradient
     Ps, qs, As, bs, los, his = (sg(x) for x in (P, q, A, b, lo, hi))
+    run_ = jnp.asarray(True) if run is None else sg(jnp.asarray(run, bool))
 
-    def search(Ps, qs, As, bs, los, his):  # the active-set loop (no derivatives needed)
+    def search(Ps, qs, As, bs, los, his, run_):  # the active-set loop (no derivatives needed)
         C, d = stack_constraints(As, bs, los, his)
         L = jnp.linalg.cholesky(Ps)
         Ch = solve_triangular(L, C.T, lower=True).T  # [M, n] rows L^-1 c_i
@@ -242,7 +283,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
         ar = jnp.arange(n)
 
         def cond(st):
-            return (~st.done) & (st.it < maxiter)
+            return (~st.done) & (st.it < maxiter) & run_
 
         def body(st):
             slot = ar < st.k
@@ -328,7 +369,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
         z_last = jnp.where(jnp.isfinite(z_last), z_last, jnp.clip(jnp.zeros(n, dtype), los, his))
         return _Search(st.act, st.k, st.it, st.done, st.infeasible, z_last, jnp.all(jnp.isfinite(L)))
 
-    st = sequential_vmap(search, batch_mode)(Ps, qs, As, bs, los, his)
+    st = sequential_vmap(search, batch_mode)(Ps, qs, As, bs, los, his, run_)
 
     # Final differentiable KKT solve on the active set (implicit differentiation).
     Cd, dd = stack_constraints(A, b, lo, hi)

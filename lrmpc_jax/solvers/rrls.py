@@ -140,7 +140,7 @@ def _widths(prep, t):
     return jnp.where(prep.keep, d, 1.0), prep.sigma1 + gap
 
 
-def _constrained_qp(prep, lo, hi, d, maxiter):
+def _constrained_qp(prep, lo, hi, d, maxiter, run=None):
     """The lower-level QP with general rows, exact also as d -> 0 (the hard case).
 
     Each penalty term (R_i z - s_i)^2 / d_i becomes v_i^2 / d_i with the equality
@@ -176,7 +176,7 @@ def _constrained_qp(prep, lo, hi, d, maxiter):
     qlo = jnp.concatenate([lo, jnp.full(k, -jnp.inf), jnp.zeros(ns)])
     qhi = jnp.concatenate([hi, jnp.full(k, jnp.inf), jnp.full(ns, jnp.inf)])
     # bounded active-set work per QP (a cycling lane would otherwise hold a whole vmapped batch)
-    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=4 * nv + 40 if maxiter is None else maxiter)
+    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=4 * nv + 40 if maxiter is None else maxiter, run=run)
     mu = sol.y[:k] - sol.y[k:2 * k]
     z = sol.z[:n]
     free = ~(sol.active_lo[:n] | sol.active_hi[:n])
@@ -184,10 +184,12 @@ def _constrained_qp(prep, lo, hi, d, maxiter):
     return QPSolution(z, mu, free, sol.iterations, sol.converged, sol.kkt_error, sol.status), extra
 
 
-def _lower_level(prep, lo, hi, t, z0, maxiter):
+def _lower_level(prep, lo, hi, t, z0, maxiter, run=None):
+    """J(lambda) by one QP; ``run=False`` (constrained QP only): skip its active-set loop (a lane
+    whose result a vmapped ``lax.cond``/``while_loop`` discards)."""
     d, lam = _widths(prep, t)
     if prep.G is not None:
-        qp, extra = _constrained_qp(prep, lo, hi, d, maxiter)
+        qp, extra = _constrained_qp(prep, lo, hi, d, maxiter, run)
         z = qp.z
         J = 0.5 * z @ prep.P @ z + prep.q @ z + extra + prep.const + lam * prep.gamma2
         return qp, J, lam
@@ -225,8 +227,8 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
     """
     inv2g = 0.5 / jnp.sqrt(prep.gamma2)
 
-    def psi_at(g, z_prev):
-        qp, _, _ = _lower_level(prep, lo, hi, jnp.log(g / prep.scale), z_prev, qp_maxiter)
+    def psi_at(g, z_prev, run):
+        qp, _, _ = _lower_level(prep, lo, hi, jnp.log(g / prep.scale), z_prev, qp_maxiter, run)
         m = _mu_norm(prep, qp)
         return 1.0 / jnp.maximum(m, jnp.finfo(m.dtype).tiny) - inv2g, lax.stop_gradient(qp.z)
 
@@ -254,7 +256,7 @@ def _secant_search(prep, lo, hi, g_lo, g_hi, psi_lo, z_lo, start_done, *, maxite
         # is not strictly inside the bracket (rounding)
         mid = jnp.where(s.b > 1e3 * s.a, geo, 0.5 * (s.a + s.b))
         c = jnp.where(s.have_b, jnp.where(ok, sec, mid), s.b)
-        fc, zc = psi_at(c, s.z)
+        fc, zc = psi_at(c, s.z, ~s.done)  # under vmap the finished lanes skip their QP
         fc = jnp.where(jnp.isnan(fc), jnp.inf, fc)
         first = ~s.have_b
         right = fc >= 0  # root in [a, c]
@@ -382,8 +384,9 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     t_star = lax.stop_gradient(res.x)
 
     def interior():
+        # under vmap this branch is a select evaluated for every lane: hard-case lanes skip their QPs
         def dJ_dt(t):
-            qp_t, _, _ = _lower_level(prep, lo, hi, t, z_lo, qp_maxiter)
+            qp_t, _, _ = _lower_level(prep, lo, hi, t, z_lo, qp_maxiter, ~hard)
             return (prep.gamma2 - 0.25 * _mu_sq(prep, qp_t)) * prep.scale * jnp.exp(t)
 
         d1, d2 = jax.jvp(dJ_dt, (t_star,), (jnp.ones_like(t_star),))
@@ -395,7 +398,7 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
         width = lax.stop_gradient(res.upper - res.lower)
         step = jnp.where(jnp.abs(lax.stop_gradient(step)) <= width + 1e-12, step, lax.stop_gradient(step) * 0.0)
         t_use = t_star - step  # derivative: dt*/dp = -(dJ_t/dp) / J_tt
-        return _lower_level(prep, lo, hi, t_use, z_lo, qp_maxiter)
+        return _lower_level(prep, lo, hi, t_use, z_lo, qp_maxiter, ~hard)
 
     def at_edge():
         return qp_lo, J_lo, lam_lo
