@@ -235,9 +235,9 @@ def test_ineq_qp_infeasible_is_reported_never_nan(inst):
 @examples(25)
 @given(ineq_qps("feasible"), st.data())
 def test_ineq_qp_is_invariant_to_row_scaling(inst, data):
-    """Scaling a row (a_i, b_i) by c_i > 0 leaves the QP unchanged: the same z (1e-9) and the
-    multipliers y_i / c_i (metamorphic property; c_i = 10^k, k in [-12, 12]: beyond, see the
-    xfail below)."""
+    """Scaling a row (a_i, b_i) by c_i > 0 leaves the QP unchanged: the same z (1e-9) and the same
+    force of the rows A'y (metamorphic property; c_i = 10^k, k in [-12, 12]; the extremes in the
+    minimal examples below)."""
     P, q, A, b, lo, hi = inst
     c = 10.0 ** np.asarray(data.draw(arrays((A.shape[0],), -12.0, 12.0)))
     s1 = solve_qp(P, q, A, b, lo, hi)
@@ -245,17 +245,18 @@ def test_ineq_qp_is_invariant_to_row_scaling(inst, data):
     assert int(s1.status) == int(s2.status) == RESULTS.SUCCESSFUL
     z1, z2 = np.asarray(s1.z), np.asarray(s2.z)
     np.testing.assert_allclose(z2, z1, rtol=0, atol=1e-9 * (1.0 + np.abs(z1).max()))
+    # the multipliers of duplicated rows are not unique; their combined force A'y is
     y1, y2 = np.asarray(s1.y), np.asarray(s2.y)
-    np.testing.assert_allclose(c * y2, y1, rtol=1e-7, atol=1e-9 * (1.0 + np.abs(y1).max()))
+    f1, f2 = A.T @ y1, (c[:, None] * A).T @ y2
+    np.testing.assert_allclose(f2, f1, rtol=1e-7, atol=1e-9 * (1.0 + np.abs(f1).max()))
 
 
-@pytest.mark.xfail(strict=True, reason="ineq_qp is not invariant to row scaling at the extremes: rows of norm "
-                   "< ~1e-154 (squared norms underflow) are reported INFEASIBLE, > ~1e154 (overflow) SUCCESSFUL at an "
-                   "infeasible z, and a dependent row of norm ~1e-14 is taken for infeasible (absolute threshold "
-                   "100 eps (1 + max|dr|) in the ratio test); found by the two properties above")
 @pytest.mark.parametrize("case", ["underflow", "overflow", "dependent_small"])
 def test_ineq_qp_row_scale_minimal_examples(case):
-    """Minimal examples (all feasible; the answers hold for every row scale s > 0).
+    """Minimal examples found by the two properties above (all feasible; the answers hold for every
+    row scale s > 0). They failed before the search scaled its rows: rows of norm < ~1e-154 (squared
+    norms underflow) were reported INFEASIBLE, > ~1e154 (overflow) SUCCESSFUL at an infeasible z, and a
+    dependent row of norm ~1e-14 was taken for infeasible (the ratio test's absolute threshold).
 
     underflow / overflow: min 1/2|z|^2 on [-0.5, 0.5]^2 s.t. s (z1 + z2) <= -s (three copies), i.e.
     z1 + z2 <= -1, s = 1e-160 / 1e160: z = (-0.5, -0.5) (s in 1e-150 .. 1e150 works).

@@ -272,6 +272,13 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
 
     def search(Ps, qs, As, bs, los, his, run_):  # the active-set loop (no derivatives needed)
         C, d = stack_constraints(As, bs, los, his)
+        # every row scaled to a unit largest entry: a row and c * row (c > 0) are one constraint, and the
+        # search's thresholds (dependency, ratio test) then do not depend on how a row was scaled (rows of
+        # norm 1e-160 or 1e160 used to underflow/overflow them). Only the active set leaves the search; the
+        # final KKT solve below uses the rows as given.
+        cmax = jnp.max(jnp.abs(C), axis=1)
+        cscale = jnp.where(cmax > 0, cmax, 1.0)
+        C, d = C / cscale[:, None], d / cscale
         L = jnp.linalg.cholesky(Ps)
         Ch = solve_triangular(L, C.T, lower=True).T  # [M, n] rows L^-1 c_i
         qh = solve_triangular(L, qs, lower=True)
@@ -373,8 +380,11 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
 
     # Final differentiable KKT solve on the active set (implicit differentiation).
     Cd, dd = stack_constraints(A, b, lo, hi)
-    z, uS = _kkt_active(P, q, Cd, dd, st.act, st.k)
+    cmax = sg(jnp.max(jnp.abs(Cd), axis=1))  # the search's row scaling (constant for the derivatives)
+    cscale = jnp.where(cmax > 0, cmax, 1.0)
+    z, uS = _kkt_active(P, q, Cd / cscale[:, None], dd / cscale, st.act, st.k)
     slot = jnp.arange(n) < st.k
+    uS = uS / cscale[jnp.where(slot, st.act, 0)]  # multipliers of the rows as given
     uM = jnp.zeros(M, dtype).at[jnp.where(slot, st.act, M)].add(uS, mode="drop")
     actM = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
     act_hi, act_lo = actM[m:m + n], actM[m + n:]
