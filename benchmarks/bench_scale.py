@@ -15,8 +15,8 @@ Measurements (LRMPC on the paper's problem, on whatever devices JAX sees)
                      On a 2-core machine the two processes share the cores with XLA's own threads, so
                      this measures the overhead of the distribution more than a speed-up.
 
-``--smoke``: 4 samples, batches 10 and 20, 20 runs for the process comparison (which then always
-runs); seconds to a few tens of seconds, the numbers mean nothing.
+``--smoke``: 4 samples, batches 10 and 20 (the process comparison only with ``--processes``: the
+multi-process path is tested in tests/test_distributed.py); seconds, the numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ def main():
                 devices=len(jax.devices()), runs_per_s=rate, us_per_run_step=1e6 * wall / (b * steps),
                 result_bytes_per_run=nbytes / b, peak_rss_mb=peak_rss_mb(), first_call_s=first,
                 compile_s_est=max(0.0, first - wall))
-    if args.processes or args.smoke:
+    if args.processes:
         runs = 20 if args.smoke else args.runs_mp
         for n in (1, 2):
             recs = _group(n, runs, steps, timeout=600)
