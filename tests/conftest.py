@@ -29,6 +29,12 @@ def prob():
 
 
 @pytest.fixture(scope="session")
+def ctrl(prob):
+    """The NMPC of the paper's problem (modules may override it with their own controller)."""
+    return lj.NMPC(prob)
+
+
+@pytest.fixture(scope="session")
 def case1(prob):
     """The case-1 references of 144 samples (the paper's scenario 1)."""
     return lj.case1_references(prob, steps=144)

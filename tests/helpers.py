@@ -209,3 +209,11 @@ def droop_horizon_costs(x, u, u_ref, y_ref, thetas, w, Td, n_sub, V, W, *, grad=
         return c.real
     c = c.reshape(n_s, Np)
     return c[:, 0].real, c.imag / h
+
+
+def case1_arrays(prob, steps):
+    """The paper's case-1 references of ``steps`` samples as NumPy arrays (u_ref, y_ref)."""
+    import lrmpc_jax as lj
+
+    ref = lj.case1_references(prob, steps)
+    return np.asarray(ref.u_ref), np.asarray(ref.y_ref)

@@ -17,19 +17,8 @@ N_SCREEN = 400
 
 
 @pytest.fixture(scope="module")
-def prob():
-    return lj.paper_problem()
-
-
-@pytest.fixture(scope="module")
-def ctrl(prob):
-    return lj.NMPC(prob)
-
-
-@pytest.fixture(scope="module")
-def refs(prob):
-    ref = lj.case1_references(prob, STEPS)
-    return np.asarray(ref.u_ref), np.asarray(ref.y_ref)
+def refs(prob):  # `prob` (the paper's problem) and `ctrl` (its NMPC): conftest
+    return helpers.case1_arrays(prob, STEPS)
 
 
 @pytest.fixture(scope="module")
