@@ -57,17 +57,9 @@ def make_case(prob, k):
 
 
 def _numpy_cost_and_grad(prob, x, u_ref, y_ref):
-    Np = prob.Np
+    fg = helpers.nmpc_cost_and_fd_grad(prob, x, u_ref, y_ref)
     V, W = np.asarray(prob.V), np.asarray(prob.W)
     w, th = np.asarray(prob.w), np.asarray(prob.theta_nom)
-    h = 1e-3
-    E = np.eye(Np)
-    offsets = np.concatenate([np.zeros((1, Np)), h * E, -h * E, 2 * h * E, -2 * h * E])
-
-    def fg(u):
-        C = helpers.nmpc_cost_batch(x, u[None] + offsets, u_ref, y_ref, V, W, w, th, prob.Td, prob.n_sub)
-        p1, m1, p2, m2 = (C[1 + i * Np:1 + (i + 1) * Np] for i in range(4))
-        return C[0], (8 * (p1 - m1) - (p2 - m2)) / (12 * h)
 
     def cost(u):
         return helpers.nmpc_cost_batch(x, np.atleast_2d(u), u_ref, y_ref, V, W, w, th, prob.Td, prob.n_sub)[0]

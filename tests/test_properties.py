@@ -596,20 +596,8 @@ def _check_common(sol, prob):
 
 
 def _np_cost_and_grad(prob, x, u_ref, y_ref, h=1e-3):
-    """The nominal cost with the independent numpy Droop RK4 (helpers.nmpc_cost_batch) and its
-    4th-order central-difference gradient, all in one batch."""
-    Np = prob.Np
-    V, W = np.asarray(prob.V), np.asarray(prob.W)
-    w, th = np.asarray(prob.w), np.asarray(prob.theta_nom)
-    E = np.eye(Np)
-    offsets = np.concatenate([np.zeros((1, Np)), h * E, -h * E, 2 * h * E, -2 * h * E])
-
-    def fg(u):
-        C = helpers.nmpc_cost_batch(x, u[None] + offsets, u_ref, y_ref, V, W, w, th, prob.Td, prob.n_sub)
-        p1, m1, p2, m2 = (C[1 + i * Np:1 + (i + 1) * Np] for i in range(4))
-        return C[0], (8 * (p1 - m1) - (p2 - m2)) / (12 * h)
-
-    return fg
+    """The nominal cost with the independent numpy Droop RK4 and its finite-difference gradient."""
+    return helpers.nmpc_cost_and_fd_grad(prob, x, u_ref, y_ref, h)
 
 
 @examples(15)
