@@ -66,7 +66,7 @@ from ..integrate import predict
 from ..problem import Problem, growth_extremes
 from ..sensitivity import chain_sensitivities, sample_jacobians, substep_states
 from ..solvers.admm_qp import solve_qp_admm_core
-from ..solvers.ineq_qp import solve_qp_core
+from ..solvers.ineq_qp import active_rows, solve_qp_core
 from ..solvers.minimax_qp import minimax_qp
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
@@ -209,6 +209,12 @@ class RNMPC(Controller):
         check_options(self, ints=("maxiter", "ls_maxiter", "n_linearized"))
         if self.qp not in _QP_SOLVERS:
             raise ValueError(f"`qp` must be one of {tuple(_QP_SOLVERS)}, got {self.qp!r}")
+
+    def _qp(self, P, q, A, b, lo, hi, warm_active):
+        """The constrained step's QP; the exact solver starts from the previous QP's active rows."""
+        if self.qp == "exact":
+            return solve_qp_core(P, q, A, b, lo, hi, warm_active=warm_active)
+        return _QP_SOLVERS[self.qp](P, q, A, b, lo, hi)
 
     @property
     def n_scenarios(self) -> int:
@@ -378,7 +384,7 @@ class RNMPC(Controller):
             return jnp.max(aux[0]) + aux[4] + carry[1] * aux[1]
 
         def step(z, m, aux, carry):
-            lam, nu = carry
+            lam, nu, act = carry
             costs, hsum, _, rows, spen = aux
             ci, gi, Hi = input_part(z)
 
@@ -419,7 +425,7 @@ class RNMPC(Controller):
             b_qp = jnp.concatenate([sc_b, h_b, s_b])
             qlo = jnp.concatenate([lo_b - z, jnp.array([-jnp.inf]), jnp.zeros(ne)])
             qhi = jnp.concatenate([hi_b - z, jnp.array([jnp.inf]), jnp.full(ne, jnp.inf)])
-            qp = _QP_SOLVERS[self.qp](P, q, A_qp, b_qp, qlo, qhi)
+            qp = self._qp(P, q, A_qp, b_qp, qlo, qhi, act)
             d, t, eps = qp.z[:n], qp.z[n], qp.z[n + 1:]
             y_sc, y_h = qp.y[:n_s], qp.y[n_s:n_s + n_s * nh]
             nu_new = jnp.maximum(nu, 2.0 * jnp.max(y_h, initial=0.0))
@@ -433,15 +439,17 @@ class RNMPC(Controller):
             small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(z)))
             stop = (small | ~resolvable) & qp.converged
             lam_new = jnp.where(qp.converged, y_sc, lam)
+            act_new = jnp.where(qp.converged, active_rows(qp), act)  # the next QP's warm start
             return Step(d, jnp.clip(z + d, lo, hi), dec, resolvable, stop, qp.converged | qp.infeasible,
-                        qp.iterations, qp.kkt_error, (lam_new, nu_new))
+                        qp.iterations, qp.kkt_error, (lam_new, nu_new, act_new))
 
         z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1)
         lam_w = getattr(warm, "multipliers", None)
         lam0 = jnp.zeros(n_s)
         if lam_w is not None and jnp.shape(lam_w) == (n_s,):
             lam0 = jnp.where(jnp.isfinite(lam_w) & (lam_w >= 0), lam_w, 0.0)
-        s = sqp(evaluate, step, z0, (lam0, jnp.asarray(1.0)), lo, hi, maxiter=self.maxiter,
+        m_qp = n_s + n_s * (nh + ns) + 2 * (n + 1 + ns)  # rows of [A_qp; I; -I]
+        s = sqp(evaluate, step, z0, (lam0, jnp.asarray(1.0), jnp.zeros(m_qp, bool)), lo, hi, maxiter=self.maxiter,
                 ls_maxiter=self.ls_maxiter, merit=merit)
         costs, _, hmax, rows, spen = s.aux
         ok = jnp.all(jnp.isfinite(s.u)) & jnp.all(jnp.isfinite(costs))

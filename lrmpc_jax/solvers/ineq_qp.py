@@ -72,7 +72,7 @@ from .. import _checks
 from .. import _results as R_
 
 __all__ = ["IneqQPSolution", "stack_constraints", "kkt_residual", "sequential_vmap", "solve_qp_core", "validate_qp",
-    "solve_qp"]
+    "solve_qp", "active_rows"]
 
 
 class IneqQPSolution(NamedTuple):
@@ -124,7 +124,8 @@ def kkt_residual(P, q, A, b, lo, hi, z, y, y_lo, y_hi):
     - complementarity ``max_i u_i |c_i z - d_i| / ((1 + |u|_inf)(1 + |c_i z| + |d_i|))``;
     - dual feasibility ``max(0, -min u) / (1 + |u|_inf)``, u = [y; y_hi; y_lo].
     """
-    C, d = stack_constraints(A, b, lo, hi)
+    # the rows [A; I; -I] z <= [b; hi; -lo] without forming the stacked matrix
+    d = jnp.concatenate([b, hi, -lo])
     u = jnp.concatenate([y, y_hi, y_lo])
     Pz = P @ z
     Aty = A.T @ y
@@ -133,7 +134,7 @@ def kkt_residual(P, q, A, b, lo, hi, z, y, y_lo, y_hi):
     ninf = lambda v: jnp.max(jnp.abs(v), initial=0.0)
     stat = ninf(g) / (1.0 + jnp.maximum(jnp.maximum(ninf(Pz), ninf(q)), jnp.maximum(ninf(Aty), ninf(dy))))
     fin = jnp.isfinite(d)
-    Cz = C @ z
+    Cz = jnp.concatenate([A @ z, z, -z])
     d0 = jnp.where(fin, d, 0.0)
     s = jnp.where(fin, Cz - d0, 0.0)
     rs = 1.0 + jnp.abs(Cz) + jnp.abs(d0)
@@ -158,13 +159,29 @@ class _State(NamedTuple):
     infeasible: jax.Array
 
 
-def _kkt_active(P, q, C, d, act, k):
-    """Differentiable solve of the equality-constrained KKT system of the active slots."""
+def _gather_rows(A, b, lo, hi, idx):
+    """Rows ``idx`` of ``C = [A; I; -I]``, ``d = [b; hi; -lo]`` (see :func:`stack_constraints`),
+    gathered without forming C."""
+    A, b, lo, hi = (jnp.asarray(v) for v in (A, b, lo, hi))
+    m, n = A.shape
+    i_b = jnp.clip(idx - m, 0, 2 * n - 1)
+    j = jnp.where(i_b < n, i_b, i_b - n)  # the bounded entry
+    sign = jnp.where(i_b < n, 1.0, -1.0)
+    rows_b = sign[:, None] * (jnp.arange(n)[None, :] == j[:, None])
+    d_b = jnp.where(i_b < n, hi[j], -lo[j])
+    if m == 0:
+        return rows_b.astype(A.dtype), d_b
+    i_a = jnp.clip(idx, 0, m - 1)
+    is_a = idx < m
+    return jnp.where(is_a[:, None], A[i_a], rows_b), jnp.where(is_a, b[i_a], d_b)
+
+
+def _kkt_active(P, q, CS, dS, slot):
+    """Differentiable solve of the equality-constrained KKT system of the active slots
+    (``CS`` [n, n]: row j the normal of slot j, ``dS`` its right-hand side; ``slot`` the used slots)."""
     n = P.shape[0]
-    slot = jnp.arange(n) < k
-    idx = jnp.where(slot, act, 0)
-    N = jnp.where(slot[None, :], C[idx].T, 0.0)  # [n, n], column j = c_{act[j]}
-    dS = jnp.where(slot, d[idx], 0.0)
+    N = jnp.where(slot[None, :], CS.T, 0.0)  # [n, n], column j = c_{act[j]}
+    dS = jnp.where(slot, dS, 0.0)
     K = jnp.block([[P, N], [N.T, -jnp.diag(jnp.where(slot, 0.0, 1.0))]])
     rhs = jnp.concatenate([-q, dS])
     # the derivative is the implicit one, d sol = K^-1 (d rhs - dK sol) (custom_linear_solve);
@@ -211,6 +228,68 @@ class _Search(NamedTuple):
     chol_ok: jax.Array
 
 
+def active_rows(sol: IneqQPSolution):
+    """The [m + 2n] bool mask of the active rows of ``[A; I; -I]`` (general rows, upper, lower
+    bounds) of a solution: the ``warm_active`` argument of :func:`solve_qp_core`."""
+    return jnp.concatenate([sol.active, sol.active_hi, sol.active_lo])
+
+
+def _warm_start(st0, Ch, qh, d, nrm, guess, dep_tol, rounds: int = 4):
+    """A dual-feasible start from a guessed active set (Goldfarb & Idnani's method may start at
+    the minimiser of any active set whose multipliers are >= 0).
+
+    For the guessed rows S (normals N = Ch_S^T, in w coordinates) the equality-constrained
+    minimiser of 1/2 |w|^2 + qh'w s.t. N^T w = d_S is w = -qh - N u with
+    N^T N u = -N^T qh - d_S; with N = Q R: u = R^-1 (-Q_1^T qh - R^-T d_S). Rows with a
+    negative multiplier or a normal dependent on the earlier ones are dropped and the rest
+    recomputed, up to ``rounds`` times; a guess that still fails (or is empty) gives the
+    cold start ``st0`` (the unconstrained minimiser). The factorisation is one n x n QR.
+    """
+    n = qh.shape[0]
+    ar = jnp.arange(n)
+    idx = jnp.nonzero(guess, size=n, fill_value=-1)[0].astype(st0.act.dtype)
+
+    def attempt(act, keep):
+        # compact the kept slots to the front (their order preserved)
+        order = jnp.argsort(~keep, stable=True)
+        act = jnp.where(keep[order], act[order], -1)
+        k = jnp.sum(keep).astype(st0.k.dtype)
+        slot = ar < k
+        safe = jnp.where(slot, act, 0)
+        N = jnp.where(slot[None, :], Ch[safe].T, 0.0)
+        Q, Rm = jnp.linalg.qr(N)
+        Rm = jnp.where(slot[None, :], Rm, 0.0)
+        rdiag = jnp.abs(jnp.diag(Rm))
+        indep = ~slot | (rdiag > dep_tol * nrm[safe])
+        Rs = jnp.where(slot[:, None] & slot[None, :] & indep[None, :] & indep[:, None], Rm, 0.0) \
+            + jnp.diag(jnp.where(slot & indep, 0.0, 1.0))
+        dS = jnp.where(slot & indep, d[safe], 0.0)
+        v = solve_triangular(Rs.T, dS, lower=True)
+        u = solve_triangular(Rs, jnp.where(slot & indep, -(Q.T @ qh) - v, 0.0), lower=False)
+        u = jnp.where(slot, u, 0.0)
+        utol = 1e-13 * (1.0 + jnp.max(jnp.abs(u)))
+        good = slot & indep & (u >= -utol) & jnp.all(jnp.isfinite(u))
+        ok = jnp.all(good | ~slot)
+        return act, k, Q, Rm, jnp.maximum(u, 0.0) * slot, good, ok
+
+    def cond(c):
+        return (~c[-1]) & (c[0] < rounds)
+
+    def body(c):
+        r, act, keep, *_ = c
+        act, k, Q, Rm, u, good, ok = attempt(act, keep)
+        return r + 1, act, good, k, Q, Rm, u, ok
+
+    c0 = (jnp.asarray(0), idx, idx >= 0, st0.k, st0.Q, st0.R, st0.u, jnp.asarray(False))
+    _, act, _, k, Q, Rm, u, ok = lax.while_loop(cond, body, c0)
+    ok = ok & (k > 0)
+    slot = ar < k
+    w = -qh - Ch[jnp.where(slot, act, 0)].T @ u
+    sel = lambda a, b: jnp.where(ok, a, b)
+    return st0._replace(w=sel(w, st0.w), act=sel(act, st0.act), u=sel(u, st0.u), k=sel(k, st0.k),
+                        Q=sel(Q, st0.Q), R=sel(Rm, st0.R))
+
+
 def sequential_vmap(fun, batch_mode: str = "auto"):
     """``fun`` (positional array arguments) whose ``jax.vmap`` runs the lanes one after the other.
 
@@ -251,7 +330,7 @@ _lu_solve_seq = sequential_vmap(_lu_solve_refined)
 
 
 def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12,
-                  batch_mode: str = "auto", run=None):
+                  batch_mode: str = "auto", run=None, warm_active=None):
     """Jit/vmap-friendly :func:`solve_qp` (no input checks); see the module docstring.
 
     ``A`` may have zero rows (box-only QP). ``maxiter`` defaults to ``3 (m + 2n) + 20``.
@@ -260,6 +339,11 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     ``run``: optional traced bool; ``False`` skips the active-set loop (the result is then
     the unconstrained minimiser with ``converged = False``): for a lane whose result a
     vmapped ``lax.cond`` (a ``select``) will discard anyway.
+    ``warm_active``: optional [m + 2n] bool guess of the active rows of ``[A; I; -I]`` (e.g.
+    :func:`active_rows` of a neighbouring QP's solution, as in an SQP loop): the search then
+    starts from the equality-constrained minimiser of those rows (see :func:`_warm_start`)
+    instead of the unconstrained one. The minimiser is the same (P is positive definite);
+    only the number of iterations changes.
     """
     n = P.shape[0]
     m = A.shape[0]
@@ -269,8 +353,9 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     sg = lax.stop_gradient
     Ps, qs, As, bs, los, his = (sg(x) for x in (P, q, A, b, lo, hi))
     run_ = jnp.asarray(True) if run is None else sg(jnp.asarray(run, bool))
+    warm_ = jnp.zeros(M, bool) if warm_active is None else sg(jnp.asarray(warm_active, bool))
 
-    def search(Ps, qs, As, bs, los, his, run_):  # the active-set loop (no derivatives needed)
+    def search(Ps, qs, As, bs, los, his, run_, warm_):  # the active-set loop (no derivatives needed)
         C, d = stack_constraints(As, bs, los, his)
         # every row scaled to a unit largest entry: a row and c * row (c > 0) are one constraint, and the
         # search's thresholds (dependency, ratio test) then do not depend on how a row was scaled (rows of
@@ -280,8 +365,11 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
         cscale = jnp.where(cmax > 0, cmax, 1.0)
         C, d = C / cscale[:, None], d / cscale
         L = jnp.linalg.cholesky(Ps)
-        Ch = solve_triangular(L, C.T, lower=True).T  # [M, n] rows L^-1 c_i
-        qh = solve_triangular(L, qs, lower=True)
+        # [M, n] rows L^-1 c_i, as C L^-T: one n x n triangular solve and a matmul (a triangular
+        # solve with M right-hand sides costs ~10x more on CPU); only the active set leaves the search
+        Linv = solve_triangular(L, jnp.eye(n, dtype=dtype), lower=True)
+        Ch = C @ Linv.T
+        qh = Linv @ qs
         nrm = jnp.linalg.norm(Ch, axis=1)
         nrm_safe = jnp.where(nrm > 0, nrm, 1.0)
         dabs = jnp.where(jnp.isfinite(d), jnp.abs(d), jnp.inf)
@@ -371,20 +459,22 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
         st0 = _State(-qh, -jnp.ones(n, i32), jnp.zeros(n, dtype), jnp.asarray(0, i32), jnp.asarray(-1, i32),
                      jnp.asarray(0.0, dtype), jnp.eye(n, dtype=dtype), jnp.zeros((n, n), dtype), jnp.asarray(0, i32),
                      jnp.asarray(False), jnp.asarray(False))
+        if warm_active is not None:
+            st0 = _warm_start(st0, Ch, qh, d, nrm, warm_ & jnp.isfinite(d) & run_, dep_tol)
         st = lax.while_loop(cond, body, st0)
         z_last = jnp.clip(solve_triangular(L.T, st.w, lower=False), los, his)
         z_last = jnp.where(jnp.isfinite(z_last), z_last, jnp.clip(jnp.zeros(n, dtype), los, his))
         return _Search(st.act, st.k, st.it, st.done, st.infeasible, z_last, jnp.all(jnp.isfinite(L)))
 
-    st = sequential_vmap(search, batch_mode)(Ps, qs, As, bs, los, his, run_)
+    st = sequential_vmap(search, batch_mode)(Ps, qs, As, bs, los, his, run_, warm_)
 
     # Final differentiable KKT solve on the active set (implicit differentiation).
-    Cd, dd = stack_constraints(A, b, lo, hi)
-    cmax = sg(jnp.max(jnp.abs(Cd), axis=1))  # the search's row scaling (constant for the derivatives)
-    cscale = jnp.where(cmax > 0, cmax, 1.0)
-    z, uS = _kkt_active(P, q, Cd / cscale[:, None], dd / cscale, st.act, st.k)
     slot = jnp.arange(n) < st.k
-    uS = uS / cscale[jnp.where(slot, st.act, 0)]  # multipliers of the rows as given
+    CS, dS = _gather_rows(A, b, lo, hi, jnp.where(slot, st.act, 0))  # the active rows of [A; I; -I]
+    cmax = sg(jnp.max(jnp.abs(CS), axis=1))  # the search's row scaling (constant for the derivatives)
+    cscale = jnp.where(cmax > 0, cmax, 1.0)
+    z, uS = _kkt_active(P, q, CS / cscale[:, None], dS / cscale, slot)
+    uS = uS / cscale  # multipliers of the rows as given
     uM = jnp.zeros(M, dtype).at[jnp.where(slot, st.act, M)].add(uS, mode="drop")
     actM = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
     act_hi, act_lo = actM[m:m + n], actM[m + n:]
