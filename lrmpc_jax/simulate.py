@@ -44,6 +44,7 @@ flag is False.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from functools import partial
 from typing import Any, NamedTuple, Optional
@@ -168,7 +169,11 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
             exact other states, as in the paper) or a soft sensor such as
             :class:`lrmpc_jax.estimate.EKF`, whose estimate from the noisy output alone
             the controller then sees (its ``predict(state, u)`` / ``update(state, y)``
-            run inside the loop).
+            run inside the loop). With several outputs and measurement faults it corrects with
+            the outputs that arrived (``update(state, y, valid=mask)`` where the filter takes
+            a ``valid`` mask, as lj.EKF does; otherwise the missing entries are its predicted
+            outputs), and its innovation gate accepts or rejects a sample as a whole
+            (``flags.rejected`` is then set on each output that arrived).
         plant: ``"rk4"`` (default: the paper's fixed-step RK4 with ``prob.Td``) or
             ``"adaptive"`` (``diffrax.Kvaerno5`` with ``PIDController(plant_rtol,
             plant_atol)`` over each sample, input held, at most ``plant_max_steps``
@@ -245,12 +250,13 @@ def check_estimator(estimator, prob):
         if not callable(getattr(estimator, m, None)):
             raise ValueError(f"`estimator` must be None or a filter with init/predict/update (e.g. lj.EKF), "
                              f"got {type(estimator).__name__}")
-    if prob.model.ny > 1:
-        raise ValueError("`estimator`: the EKF in the loop supports models with one output (ny = 1)")
     est_prob = getattr(estimator, "prob", None)
     if est_prob is not None and est_prob.model.nx != prob.model.nx:
         raise ValueError(f"`estimator` is for a model with {est_prob.model.nx} states, the controller's has "
                          f"{prob.model.nx}")
+    if est_prob is not None and est_prob.model.ny != prob.model.ny:
+        raise ValueError(f"`estimator` is for a model with {est_prob.model.ny} outputs, the controller's has "
+                         f"{prob.model.ny}")
 
 
 def check_integral_gain(integral_gain):
@@ -267,6 +273,14 @@ def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_
     return simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, steps=steps, light=light,
                          fallback=fallback, integral_gain=integral_gain, estimator=estimator, plant=plant,
                          plant_tol=plant_tol, plant_max_steps=plant_max_steps, faults=faults)
+
+
+def _takes_valid(estimator):
+    """The estimator's ``update`` takes a ``valid`` mask of the measured outputs (as lj.EKF's does)."""
+    try:
+        return "valid" in inspect.signature(estimator.update).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _physical(model, x):
@@ -372,7 +386,7 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
             est = jax.tree_util.tree_map(lambda a, b: jnp.where(k > 0, a, b), pred, est)
             if mf is None and getattr(estimator, "gate", None) is None:
                 est = estimator.update(est, y)
-            else:
+            elif model.ny == 1:
                 y_pred = model.output(est.x)
                 y_safe = jnp.where(flags.missing, y_pred, y) if mf is not None else y
                 upd = estimator.update(est, y_safe)
@@ -380,6 +394,19 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
                 rejected = jnp.asarray(getattr(upd, "rejected", False)) & ~skip
                 est = jax.tree_util.tree_map(lambda a, b: jnp.where(skip, a, b), est, upd)
                 y_used = jnp.where(skip | rejected, y_pred, y_safe)
+                flags = flags._replace(rejected=rejected)
+            else:  # several outputs: each may be missing; the gate accepts or rejects the sample as a whole
+                y_pred = model.output(est.x)
+                missing = flags.missing if mf is not None else jnp.zeros(y_tail, bool)
+                y_safe = jnp.where(missing, y_pred, y)  # a filter without `valid` sees a zero innovation there
+                if mf is not None and _takes_valid(estimator):
+                    upd = estimator.update(est, y_safe, valid=~missing)
+                else:
+                    upd = estimator.update(est, y_safe)
+                skip = jnp.all(missing)
+                rejected = jnp.asarray(getattr(upd, "rejected", False)) & ~skip & ~missing  # [ny]
+                est = jax.tree_util.tree_map(lambda a, b: jnp.where(skip, a, b), est, upd)
+                y_used = jnp.where(missing | rejected, y_pred, y_safe)
                 flags = flags._replace(rejected=rejected)
             x_meas = est.x
         # integral action with conditional integration (frozen while the last input is saturated)
