@@ -28,7 +28,7 @@ from scipy.optimize import minimize
 
 from lrmpc_jax import _results as RESULTS
 from lrmpc_jax.solvers.admm_qp import solve_qp_admm, solve_qp_admm_core
-from lrmpc_jax.solvers.ineq_qp import IneqQPSolution, solve_qp, solve_qp_core
+from lrmpc_jax.solvers.ineq_qp import IneqQPSolution, active_rows, solve_qp, solve_qp_core
 from lrmpc_jax.solvers.qp import solve_box_qp
 
 N_SMALL, M_SMALL = 4, 6  # one shape for all enumeration tests (one compilation)
@@ -250,6 +250,47 @@ def test_exact_vs_scipy_larger():
         # the exact solution is at least as good as SLSQP's (which may be slightly infeasible)
         assert objective(inst[0], inst[1], z) <= objective(inst[0], inst[1], zs) + 1e-7
         assert int(np.asarray(sol.active).sum()) > 0  # the rows matter
+
+
+_exact_warm = jax.jit(lambda P, q, A, b, lo, hi, g: solve_qp_core(P, q, A, b, lo, hi, warm_active=g))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_warm_start_vs_enumeration(kind):
+    """A guessed active set (the exact one, a random one, its complement, a neighbouring QP's)
+    changes the iterations, never the minimiser: each warm solve equals the brute-force
+    enumeration; the exact guess needs no active-set change."""
+    rng = np.random.default_rng(300 + KINDS.index(kind))
+    checked = 0
+    for _ in range(SEEDS_PER_KIND):
+        inst = random_qp(rng, kind=kind)
+        ref = enumerate_qp(*inst)
+        cold = _exact(*j(*inst))
+        mask = np.asarray(active_rows(cold))
+        P, q, A, b, lo, hi = inst
+        near = _exact(*j(P, q + 0.3 * rng.normal(size=q.shape), A, b, lo, hi))  # a neighbouring QP
+        guesses = [mask, ~mask, rng.random(mask.size) < 0.5, np.ones_like(mask), np.asarray(active_rows(near))]
+        for g in guesses:
+            sol = _exact_warm(*j(*inst), jnp.asarray(g))
+            if ref is None:
+                assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
+                assert np.isfinite(np.asarray(sol.z)).all()
+                continue
+            check_solution(sol, *inst)
+            np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
+            checked += 1
+        if ref is not None:
+            assert int(_exact_warm(*j(*inst), jnp.asarray(mask)).iterations) <= 1
+    assert checked >= 15  # >= 3 feasible instances x 5 guesses per kind
+
+
+def test_warm_start_infeasible():
+    for inst in infeasible_instances():
+        n = inst[0].shape[0]
+        for g in (np.ones(inst[2].shape[0] + 2 * n, bool), np.zeros(inst[2].shape[0] + 2 * n, bool)):
+            sol = _exact_warm(*j(*inst), jnp.asarray(g))
+            assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
+            assert np.isfinite(np.asarray(sol.z)).all()
 
 
 def infeasible_instances():
