@@ -176,9 +176,10 @@ def _gather_rows(A, b, lo, hi, idx):
     return jnp.where(is_a[:, None], A[i_a], rows_b), jnp.where(is_a, b[i_a], d_b)
 
 
-def _kkt_active(P, q, CS, dS, slot):
+def _kkt_active(P, q, CS, dS, slot, run=None):
     """Differentiable solve of the equality-constrained KKT system of the active slots
-    (``CS`` [n, n]: row j the normal of slot j, ``dS`` its right-hand side; ``slot`` the used slots)."""
+    (``CS`` [n, n]: row j the normal of slot j, ``dS`` its right-hand side; ``slot`` the used slots;
+    ``run`` False: the factorisation is skipped and the solution is zero)."""
     n = P.shape[0]
     N = jnp.where(slot[None, :], CS.T, 0.0)  # [n, n], column j = c_{act[j]}
     dS = jnp.where(slot, dS, 0.0)
@@ -186,8 +187,13 @@ def _kkt_active(P, q, CS, dS, slot):
     rhs = jnp.concatenate([-q, dS])
     # the derivative is the implicit one, d sol = K^-1 (d rhs - dK sol) (custom_linear_solve);
     # the factorisation runs lane by lane under vmap (see _lu_solve_refined)
-    sol = lax.custom_linear_solve(lambda v: K @ v, rhs, solve=lambda _, r: _lu_solve_seq(K, r),
-                                  transpose_solve=lambda _, r: _lu_solve_seq(K.T, r))
+    if run is None:
+        solve = lambda _, r: _lu_solve_seq(K, r)
+        tsolve = lambda _, r: _lu_solve_seq(K.T, r)
+    else:
+        solve = lambda _, r: _lu_solve_seq_run(K, r, run)
+        tsolve = lambda _, r: _lu_solve_seq_run(K.T, r, run)
+    sol = lax.custom_linear_solve(lambda v: K @ v, rhs, solve=solve, transpose_solve=tsolve)
     return sol[:n], jnp.where(slot, sol[n:], 0.0)
 
 
@@ -327,6 +333,9 @@ def sequential_vmap(fun, batch_mode: str = "auto"):
 #: fan the batch out over XLA's intra-op thread pool and wait on it, which stalls (minutes) when
 #: several such calls run at once from the pool's own threads (a vmapped batch of ~40+ solves)
 _lu_solve_seq = sequential_vmap(_lu_solve_refined)
+#: the same with a ``run`` flag: False skips the factorisation (a lane a vmapped select discards)
+_lu_solve_seq_run = sequential_vmap(
+    lambda K, r, run: lax.cond(run, lambda _: _lu_solve_refined(K, r), lambda _: jnp.zeros_like(r), None))
 
 
 def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12,
@@ -336,9 +345,9 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     ``A`` may have zero rows (box-only QP). ``maxiter`` defaults to ``3 (m + 2n) + 20``.
     ``batch_mode`` says how ``jax.vmap`` batches the active-set loop (see
     :func:`sequential_vmap`; default: lanes in sequence on CPU, in lock-step elsewhere).
-    ``run``: optional traced bool; ``False`` skips the active-set loop (the result is then
-    the unconstrained minimiser with ``converged = False``): for a lane whose result a
-    vmapped ``lax.cond`` (a ``select``) will discard anyway.
+    ``run``: optional traced bool; ``False`` skips the search and the final factorisation (the
+    result is then not a solution: ``z`` = 0 clipped to the box, ``converged = False``): for a
+    lane whose result a vmapped ``lax.cond`` (a ``select``) will discard anyway.
     ``warm_active``: optional [m + 2n] bool guess of the active rows of ``[A; I; -I]`` (e.g.
     :func:`active_rows` of a neighbouring QP's solution, as in an SQP loop): the search then
     starts from the equality-constrained minimiser of those rows (see :func:`_warm_start`)
@@ -466,14 +475,25 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
         z_last = jnp.where(jnp.isfinite(z_last), z_last, jnp.clip(jnp.zeros(n, dtype), los, his))
         return _Search(st.act, st.k, st.it, st.done, st.infeasible, z_last, jnp.all(jnp.isfinite(L)))
 
-    st = sequential_vmap(search, batch_mode)(Ps, qs, As, bs, los, his, run_, warm_)
+    def search_or_skip(Ps, qs, As, bs, los, his, run_, warm_):
+        # a lane that is not run skips the whole search (factorisations included): with lanes in
+        # sequence this cond is a real branch, so a vmapped select that discards the lane costs ~nothing
+        def skip(_):
+            i32 = jnp.int32
+            return _Search(-jnp.ones(n, i32), jnp.asarray(0, i32), jnp.asarray(0, i32), jnp.asarray(False),
+                           jnp.asarray(False), jnp.clip(jnp.zeros(n, dtype), los, his), jnp.asarray(True))
+
+        return lax.cond(run_, lambda _: search(Ps, qs, As, bs, los, his, run_, warm_), skip, None)
+
+    st = sequential_vmap(search_or_skip if run is not None else search, batch_mode)(Ps, qs, As, bs, los, his, run_,
+                                                                                      warm_)
 
     # Final differentiable KKT solve on the active set (implicit differentiation).
     slot = jnp.arange(n) < st.k
     CS, dS = _gather_rows(A, b, lo, hi, jnp.where(slot, st.act, 0))  # the active rows of [A; I; -I]
     cmax = sg(jnp.max(jnp.abs(CS), axis=1))  # the search's row scaling (constant for the derivatives)
     cscale = jnp.where(cmax > 0, cmax, 1.0)
-    z, uS = _kkt_active(P, q, CS / cscale[:, None], dS / cscale, slot)
+    z, uS = _kkt_active(P, q, CS / cscale[:, None], dS / cscale, slot, None if run is None else run_)
     uS = uS / cscale  # multipliers of the rows as given
     uM = jnp.zeros(M, dtype).at[jnp.where(slot, st.act, M)].add(uS, mode="drop")
     actM = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")

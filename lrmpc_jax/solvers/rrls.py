@@ -111,6 +111,7 @@ class _Prepared(NamedTuple):
     h: Optional[jax.Array] = None
     soft: Optional[np.ndarray] = None  # [mc] bool (static): soft rows, with slacks
     rho: Optional[jax.Array] = None  # [n_soft] their l1 weights
+    cqp: Optional[tuple] = None  # the constrained lower-level QP's lambda-independent data (see _constrained_qp_data)
 
 
 def _prepare(A, b, C, V, W, gamma):
@@ -158,12 +159,28 @@ def _constrained_qp(prep, lo, hi, d, maxiter, run=None):
     from .ineq_qp import solve_qp_core
 
     n, k = prep.P.shape[0], prep.R.shape[0]
+    P0, q, A, b, qlo, qhi = _constrained_qp_data(prep, lo, hi) if prep.cqp is None else prep.cqp
+    nv = P0.shape[0]
+    P = P0.at[n:n + k, n:n + k].set(jnp.diag(1.0 / d))  # the only lambda-dependent block
+    # bounded active-set work per QP (a cycling lane would otherwise hold a whole vmapped batch)
+    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=4 * nv + 40 if maxiter is None else maxiter, run=run)
+    mu = sol.y[:k] - sol.y[k:2 * k]
+    z = sol.z[:n]
+    free = ~(sol.active_lo[:n] | sol.active_hi[:n])
+    extra = 0.5 * jnp.sum((prep.R @ z - prep.s) * mu) + (0.0 if prep.rho is None else prep.rho @ sol.z[n + k:])
+    return QPSolution(z, mu, free, sol.iterations, sol.converged, sol.kkt_error, sol.status), extra
+
+
+def _constrained_qp_data(prep, lo, hi):
+    """(P without its penalty block, q, A, b, lo, hi) of :func:`_constrained_qp`: built once per
+    solve (they do not depend on lambda), not once per trial lambda."""
+    n, k = prep.P.shape[0], prep.R.shape[0]
     soft = np.zeros(prep.G.shape[0], bool) if prep.soft is None else prep.soft
     hard_i, soft_i = np.flatnonzero(~soft), np.flatnonzero(soft)
     ns = soft_i.size
     nv = n + k + ns
     mu_eps = 1e-9 * (1.0 + jnp.trace(prep.P) / n)
-    P = jnp.zeros((nv, nv)).at[:n, :n].set(prep.P).at[n:n + k, n:n + k].set(jnp.diag(1.0 / d))
+    P = jnp.zeros((nv, nv)).at[:n, :n].set(prep.P)
     P = P.at[n + k:, n + k:].set(mu_eps * jnp.eye(ns))
     q = jnp.concatenate([prep.q, jnp.zeros(k), jnp.zeros(ns) if prep.rho is None else prep.rho])
     eye_k = jnp.eye(k)
@@ -175,13 +192,7 @@ def _constrained_qp(prep, lo, hi, d, maxiter, run=None):
     b = jnp.concatenate([prep.s, -prep.s, prep.h[hard_i], prep.h[soft_i]])
     qlo = jnp.concatenate([lo, jnp.full(k, -jnp.inf), jnp.zeros(ns)])
     qhi = jnp.concatenate([hi, jnp.full(k, jnp.inf), jnp.full(ns, jnp.inf)])
-    # bounded active-set work per QP (a cycling lane would otherwise hold a whole vmapped batch)
-    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=4 * nv + 40 if maxiter is None else maxiter, run=run)
-    mu = sol.y[:k] - sol.y[k:2 * k]
-    z = sol.z[:n]
-    free = ~(sol.active_lo[:n] | sol.active_hi[:n])
-    extra = 0.5 * jnp.sum((prep.R @ z - prep.s) * mu) + (0.0 if prep.rho is None else prep.rho @ sol.z[n + k:])
-    return QPSolution(z, mu, free, sol.iterations, sol.converged, sol.kkt_error, sol.status), extra
+    return P, q, A, b, qlo, qhi
 
 
 def _lower_level(prep, lo, hi, t, z0, maxiter, run=None):
@@ -323,6 +334,7 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     prep = _prepare(A, b, C, V, W, gamma)
     if G is not None:
         prep = prep._replace(G=G, h=h, soft=None if soft is None else np.asarray(soft, bool), rho=rho)
+        prep = prep._replace(cqp=_constrained_qp_data(prep, lo, hi))
     t_lo = jnp.log(HARD_CASE_EPS)
     tiny = jnp.finfo(A.dtype).tiny
 
