@@ -22,6 +22,7 @@ from . import distributed, study
 from .cases.droop import (
     CASE1_D_REF,
     DROOP,
+    DayNightLight,
     case1_references,
     case2_references,
     day_night_light,
@@ -53,7 +54,7 @@ __all__ = [
     "CASE1_D_REF", "DROOP", "EKF", "EKFState", "GoldenResult", "LRMPC", "LRMPCSolution", "Model",
     "MonteCarloResult", "NMPC", "NMPCSolution", "Controller", "Problem", "QPSolution", "RESULTS", "RNMPC",
     "RNMPCSolution", "RRLSSolution", "TuneResult", "Trajectory", "case1_references", "case2_references",
-    "closed_loop_objective", "day_night_light", "draw_parameters", "droop_rhs", "equilibrium",
+    "closed_loop_objective", "DayNightLight", "day_night_light", "draw_parameters", "droop_rhs", "equilibrium",
     "golden_section", "growth_extremes", "linearize", "make_problem", "monte_carlo", "paper_problem",
     "predict", "rk4_step", "rrls", "rrls_lower_level", "simulate", "solve_box_qp", "step_sample",
     "summarize", "theta_mirror", "theta_real", "tune",

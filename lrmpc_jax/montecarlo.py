@@ -19,7 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _checks
 from .faults import check_faults
-from .simulate import _as_sequence, check_estimator, check_integral_gain, check_plant, simulate_core
+from .simulate import _as_sequence, check_estimator, check_integral_gain, check_plant, simulate_core, split_light
 
 __all__ = ["AUTO_CHUNK", "MonteCarloResult", "draw_parameters", "noise_keys", "default_references", "monte_carlo",
     "summarize"]
@@ -87,7 +87,10 @@ def noise_keys(key, n_runs: int):
 
 
 def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fallback, integral_gain=0.0,
-               estimator=None, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000, faults=(None, None)):
+               estimator=None, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000, faults=(None, None),
+               light_traced=None):
+    light = light if light_traced is None else light_traced
+
     def one(theta, k):
         tr = simulate_core(ctrl, x0, u_ref, y_ref, theta, k, noise_std, steps=steps, light=light, fallback=fallback,
                            integral_gain=integral_gain, estimator=estimator, plant=plant, plant_tol=plant_tol,
@@ -254,6 +257,9 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
                                               plant_max_steps=plant_max_steps)
     if mf is not None or af is not None:
         plant_kw.update(faults=(mf, af))
+    light, light_traced = split_light(light)  # a pytree profile is traced (see lj.simulate)
+    if light_traced is not None:
+        plant_kw.update(light_traced=light_traced)
 
     mesh = _mesh()
     if isinstance(chunk_size, str):

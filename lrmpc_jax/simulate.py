@@ -157,7 +157,10 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
             [k, k+Np)), or constants (a scalar, or one [nu] / [ny] vector).
         steps: number of samples (static).
         theta_plant: [ntheta] plant parameters (default theta_nom).
-        light: ``None`` (the plant uses the model's w) or a function ``t -> I``.
+        light: ``None`` (the plant uses the model's w) or a function ``t -> I`` replacing the
+            last exogenous input ``w[-1]`` at every RK4 stage. A pytree profile such as
+            :class:`lrmpc_jax.DayNightLight` is a traced argument (changing its numbers does not
+            recompile); a plain function is static (each distinct one compiles its own loop).
         key: PRNG key for the measurement noise (default ``PRNGKey(0)``).
         noise_std: standard deviation of the noise on the measured output(s) (0: off).
         fallback: ``"nonfinite"`` (default; the controller's own safe input) or
@@ -223,9 +226,23 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
                                               plant_max_steps=plant_max_steps)
     if mf is not None or af is not None:
         plant_kw.update(faults=(mf, af))
+    light, light_traced = split_light(light)
     return _simulate_jit(ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref, jnp.asarray(theta_plant, jnp.float64),
                          key, jnp.asarray(noise_std, jnp.float64), jnp.asarray(integral_gain, jnp.float64), estimator,
-                         steps=int(steps), light=light, fallback=fallback, **plant_kw)
+                         light_traced, steps=int(steps), light=light, fallback=fallback, **plant_kw)
+
+
+def split_light(light):
+    """``(static, traced)``: a plain function ``t -> I`` is a static argument of the jitted loop
+    (each distinct function compiles its own); a pytree profile with numeric leaves (e.g.
+    :class:`lrmpc_jax.DayNightLight`) is traced, its leaves as float64 arrays, so profiles
+    that differ only in their numbers share one program."""
+    if light is None:
+        return None, None
+    leaves = jax.tree_util.tree_leaves(light)
+    if leaves and all(isinstance(a, (int, float, np.ndarray, np.generic, jax.Array)) for a in leaves):
+        return None, jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), light)
+    return light, None
 
 
 def check_plant(plant, plant_rtol, plant_atol, plant_max_steps):
@@ -268,8 +285,10 @@ def check_integral_gain(integral_gain):
 
 
 @partial(jax.jit, static_argnames=("steps", "light", "fallback", "plant", "plant_max_steps"))
-def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, estimator, *, steps, light,
-                  fallback, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000, faults=(None, None)):
+def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, estimator, light_traced, *,
+                  steps, light, fallback, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000,
+                  faults=(None, None)):
+    light = light if light_traced is None else light_traced
     return simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, steps=steps, light=light,
                          fallback=fallback, integral_gain=integral_gain, estimator=estimator, plant=plant,
                          plant_tol=plant_tol, plant_max_steps=plant_max_steps, faults=faults)

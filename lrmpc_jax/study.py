@@ -94,8 +94,8 @@ def _digest(obj) -> str:
 def _jsonable(v):
     if v is None or isinstance(v, (bool, int, float, str)):
         return v
-    if callable(v) and not isinstance(v, (jax.Array, np.ndarray)):
-        return f"{getattr(v, '__module__', '')}.{getattr(v, '__qualname__', repr(v))}"
+    if callable(v) and not isinstance(v, (jax.Array, np.ndarray)) and jax.tree_util.tree_leaves(v) in ([], [v]):
+        return f"{getattr(v, '__module__', '')}.{getattr(v, '__qualname__', repr(v))}"  # a plain function
     if isinstance(v, (jax.Array, np.ndarray, np.generic)):
         a = _as_numpy(v)
         if a.size <= 16:

@@ -122,6 +122,27 @@ def test_compiles_once_per_shape(prob, ctrl, refs1, refs25):
     assert lj_simulate._simulate_jit._cache_size() == n0
 
 
+def test_light_profile_is_traced(prob, ctrl, short_refs):
+    """A DayNightLight is a traced argument: amplitude 0 is bit-for-bit the run without a light,
+    other numbers reuse the same compiled loop, and the profile equals the same formula given
+    as a plain (static) function."""
+    u_ref, y_ref = short_refs
+    th = lj.theta_real(prob)
+    kw = dict(steps=SHORT, theta_plant=th, key=jax.random.PRNGKey(5), noise_std=0.1)
+    none = lj.simulate(ctrl, prob.x0, u_ref, y_ref, **kw)
+    flat = lj.simulate(ctrl, prob.x0, u_ref, y_ref, light=lj.DayNightLight(amplitude=0.0), **kw)
+    for a, b in zip(jax.tree_util.tree_leaves(none), jax.tree_util.tree_leaves(flat)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    n0 = lj_simulate._simulate_jit._cache_size()
+    dn = lj.simulate(ctrl, prob.x0, u_ref, y_ref, light=lj.DayNightLight(amplitude=150.0, base=500.0), **kw)
+    assert lj_simulate._simulate_jit._cache_size() == n0  # new numbers, same program
+    fn = lj.simulate(ctrl, prob.x0, u_ref, y_ref,
+                     light=lambda t: 150.0 * jnp.maximum(0.0, jnp.sin(2.0 * jnp.pi * t)) ** 2 + 500.0, **kw)
+    assert lj_simulate._simulate_jit._cache_size() == n0 + 1  # a plain function is static: its own program
+    np.testing.assert_allclose(np.asarray(dn.x), np.asarray(fn.x), rtol=1e-13)
+    assert np.max(np.abs(np.asarray(dn.x) - np.asarray(none.x))) > 1e-3  # the light acts
+
+
 # ---------------------------------------------------------------- short runs with the day/night light
 
 

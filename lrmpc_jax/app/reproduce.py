@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..cases.droop.light import DayNightLight
 from .report import PAPER_TABLE3, machine_info, write_table
 
 #: The paper's reported values (Table III, seconds per sample, is :data:`lrmpc_jax.app.report.PAPER_TABLE3`;
@@ -21,6 +22,11 @@ from .report import PAPER_TABLE3, machine_info, write_table
 PAPER_TABLE4 = {"NMPC": (-0.07, 0.219), "LRMPC": (-0.05, 0.014)}  # mean, std of per-run mean(X - X_ref)
 PAPER_LIGHT = {"NMPC": 0.8, "LRMPC": 0.3, "RNMPC": "smallest"}  # steady tracking error
 
+
+#: the constant light of scenario 1 (and its integral-action rerun) as the day/night profile of amplitude 0
+#: (the same plant as no profile, bit for bit): every single closed loop of a controller is then one
+#: compiled program (the profile is a traced argument), not one with and one without the light
+CONSTANT_LIGHT = DayNightLight(amplitude=0.0)
 
 #: integral gain K_I (1/day) of the beyond-the-paper offset-free runs (``lj.simulate(integral_gain=...)``)
 INTEGRAL_GAIN = 10.0
@@ -88,7 +94,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     s1 = {}
     for name, c in ctrls.items():
         tr = lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=steps, theta_plant=theta_real,
-                         key=jax.random.fold_in(key, 11), noise_std=0.1)
+                         key=jax.random.fold_in(key, 11), noise_std=0.1, light=CONSTANT_LIGHT)
         s1[name] = jax.device_get(tr)
         bar.update()
     summary["scenario1"] = {n: {"mean_abs_error": float(np.mean(np.abs(t.error))),
@@ -175,7 +181,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     s5, s5_tr, rows_i = {}, {}, []
     for name, c in ctrls.items():
         tr1 = jax.device_get(lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=steps, theta_plant=theta_real,
-                                         key=jax.random.fold_in(key, 11), noise_std=0.1,
+                                         key=jax.random.fold_in(key, 11), noise_std=0.1, light=CONSTANT_LIGHT,
                                          integral_gain=INTEGRAL_GAIN))
         tr4 = jax.device_get(lj.simulate(c, prob.x0, D_e, 25.0, steps=steps, theta_plant=theta_real,
                                          light=lj.day_night_light, key=jax.random.fold_in(key, 44), noise_std=0.1,

@@ -10,6 +10,7 @@
   with numpy/scipy only (no JAX), for timing and agreement checks.
 """
 
+from .light import DayNightLight as DayNightLight
 from .light import day_night_light as day_night_light
 from .model import DROOP as DROOP
 from .model import DROOP_THETA_NAMES as DROOP_THETA_NAMES
