@@ -10,8 +10,13 @@ the box QPs (implicit differentiation on the final active set, see
 :mod:`lrmpc_jax.qp`), through lambda* of the LRMPC (implicit function theorem on
 dJ/dlambda = 0, or the constant lambda_min in the hard case, see
 :mod:`lrmpc_jax.rrls`) and through the NMPC optimum (implicit function theorem,
-:mod:`lrmpc_jax.implicit`). RNMPC is not differentiable (its min-max solution is
-non-smooth in the data) and is rejected.
+:mod:`lrmpc_jax.solvers.implicit`). State/output (and input-rate) constraints are
+supported for both: the LRMPC differentiates its QP on the final active set of
+the tightened rows, the NMPC the KKT system of its final active set (active rows
+as equalities, violated soft rows through their exact penalty); at a degenerate
+active set (a row active with a zero multiplier) the gradient is one of the
+one-sided ones. RNMPC is not differentiable (its min-max solution is non-smooth
+in the data, and its constrained path has no derivatives) and is rejected.
 
 Weights are parameterised positive: ``"log-diag"`` (V = diag(exp a), W = diag(exp b))
 or ``"cholesky"`` (V = L L^T with L lower triangular, positive log-diagonal).
@@ -112,13 +117,25 @@ def closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_ref, y_ref, *, steps: 
     return jnp.sum(jnp.where(run_weights > 0, run_weights * costs, 0.0)) / jnp.sum(run_weights)
 
 
+def _constrained_verified():
+    """The controllers whose derivatives through state/output (and input-rate) constraints are
+    implemented and checked against finite differences (tests/test_constrained_grads.py): the
+    LRMPC (implicit differentiation of its QP on the final active set of the tightened rows) and
+    the NMPC (implicit function theorem on the KKT system of its final active set,
+    :func:`lrmpc_jax.solvers.implicit.implicit_kkt_argmin`)."""
+    from .controllers.lrmpc import LRMPC
+    from .controllers.nmpc import NMPC
+
+    return (LRMPC, NMPC)
+
+
 def _check_differentiable(ctrl):
-    if ctrl.prob.constrained:
-        raise ValueError("`ctrl`: gradients through state/output constraints are not implemented; tune the "
-                         "weights on the problem without them (or with soft constraints removed)")
     if not getattr(type(ctrl), "differentiable", False):
         raise ValueError(f"`ctrl` ({type(ctrl).__name__}) is not differentiable (its `differentiable` flag is "
                          "False; RNMPC's min-max solutions are non-smooth): tune NMPC or LRMPC")
+    if ctrl.prob.constrained and not isinstance(ctrl, _constrained_verified()):
+        raise ValueError(f"`ctrl` ({type(ctrl).__name__}): its gradients through state/output constraints are not "
+                         "implemented (only NMPC's and LRMPC's are); tune the weights on the problem without them")
 
 
 def _objective_impl(params, ctrl, thetas, keys, x0, u_ref, y_ref, rho, noise_std, run_weights=None, *, steps,

@@ -26,8 +26,8 @@ from ..integrate import predict
 from ..problem import Problem
 from ..sensitivity import chain_sensitivities, jacobians_along, substep_states
 from ..solvers.admm_qp import solve_qp_admm_core
-from ..solvers.implicit import implicit_box_argmin
-from ..solvers.ineq_qp import solve_qp_core
+from ..solvers.implicit import implicit_box_argmin, implicit_kkt_argmin
+from ..solvers.ineq_qp import active_rows, solve_qp_core
 from ..solvers.qp import solve_box_qp_core
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
@@ -180,18 +180,24 @@ class NMPC(Controller):
         # respect to (V, W, x, references, theta) come from the implicit function
         # theorem at the solution (lrmpc_jax.solvers.implicit), so the closed loop is
         # differentiable end to end.
-        sol = self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
-        if prob.constrained:
-            return sol  # constrained: no implicit gradients (the active constraints would enter)
         n = prob.Np * prob.model.nu
         lo = jnp.broadcast_to(prob.u_lo, (n,))
         hi = jnp.broadcast_to(prob.u_hi, (n,))
+        if prob.constrained:
+            # with state/output (or input-rate) rows: the implicit function theorem on the KKT
+            # system of the final active set (lrmpc_jax.solvers.implicit.implicit_kkt_argmin)
+            sol, act = self._solve_constrained(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
+            z_star = jax.lax.stop_gradient(sol.u.reshape(-1))
+            free, eq, weight = _constrained_active_set(prob, z_star, act, lo, hi)
+            z = implicit_kkt_argmin(_implicit_cost, _implicit_rows, z_star, params, free, eq, weight)
+            return sol._replace(u=jnp.where(sol.fallback, sol.u, z.reshape(prob.u_shape)))
+        sol = self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
         z = implicit_box_argmin(_implicit_cost, jax.lax.stop_gradient(sol.u.reshape(-1)), params, lo, hi)
         return sol._replace(u=jnp.where(sol.fallback, sol.u, z.reshape(prob.u_shape)))
 
     def _solve_nograd(self, prob, x, u_ref, y_ref, w, theta, u_prev, *, warm):
         if prob.constrained:
-            return self._solve_constrained(prob, x, u_ref, y_ref, w, theta, u_prev, warm=warm)
+            return self._solve_constrained(prob, x, u_ref, y_ref, w, theta, u_prev, warm=warm)[0]
         V, W = prob.V, prob.W
         w = prob.w if w is None else w
         lo, hi = prob.u_lo, prob.u_hi
@@ -229,6 +235,9 @@ class NMPC(Controller):
         eps >= 0 (soft rows), solved exactly by the dual active-set method of
         :mod:`lrmpc_jax.solvers.ineq_qp`. Merit: cost + soft penalty + nu * hard
         violation, nu >= 2 max hard multiplier (updated every iteration).
+
+        Returns ``(NMPCSolution, act)``, ``act`` the [nh + ns + 2 (n + ns)] active rows of the
+        last converged QP (rows of ``[A_qp; I; -I]``, see :func:`_constrained_active_set`).
         """
         V, W = prob.V, prob.W
         w = prob.w if w is None else w
@@ -258,10 +267,11 @@ class NMPC(Controller):
             cost = c_in + r @ W @ r
             return cost + spen, (xs, xsub, rows, cost + spen, hsum, hmax)
 
-        def merit(aux, nu):
-            return aux[3] + nu * aux[4]
+        def merit(aux, carry):
+            return aux[3] + carry[0] * aux[4]
 
-        def step(z, m, aux, nu):
+        def step(z, m, aux, carry):
+            nu, act = carry
             xs, xsub, rows, obj, hsum, _ = aux
             A, B, T = jacobians_along(prob, xsub, z.reshape(prob.u_shape), w, theta, wrt_theta=False)
             J, _, Xu, _ = chain_sensitivities(prob, xs, A, B, T, states=True)
@@ -278,7 +288,10 @@ class NMPC(Controller):
             b_qp = jnp.concatenate([-rows[hard_i], -rows[soft_i]])
             qlo = jnp.concatenate([lo_b - z, jnp.zeros(ns)])
             qhi = jnp.concatenate([hi_b - z, jnp.full(ns, jnp.inf)])
-            qp = _QP_SOLVERS[self.qp](P, q, A_qp, b_qp, qlo, qhi)
+            if self.qp == "exact":  # warm start: the previous QP's active rows
+                qp = solve_qp_core(P, q, A_qp, b_qp, qlo, qhi, warm_active=act)
+            else:
+                qp = _QP_SOLVERS[self.qp](P, q, A_qp, b_qp, qlo, qhi)
 
             def elastic():
                 # the linearised hard rows cannot all be met: minimise their violation with a
@@ -307,12 +320,14 @@ class NMPC(Controller):
             resolvable = dec > 1e-12 * (1.0 + jnp.abs(m_new))
             small = jnp.max(jnp.abs(d)) <= tol * (1.0 + jnp.max(jnp.abs(z)))
             stop = (small | ~resolvable) & q_conv
+            act_new = jnp.where(qp.converged, active_rows(qp), act)
             return Step(d, jnp.clip(z + d, lo, hi), dec, resolvable, stop, q_conv, qp.iterations + q_it,
-                        qp.kkt_error, nu_new)
+                        qp.kkt_error, (nu_new, act_new))
 
         z0 = warm_u(warm, u_ref, prob.u_min, prob.u_max).reshape(-1)
-        s = sqp(evaluate, step, z0, jnp.asarray(1.0), lo, hi, maxiter=self.maxiter, ls_maxiter=20,
-                merit=merit)
+        m_qp = nh + ns + 2 * (n + ns)  # rows of [A_qp; I; -I]
+        s = sqp(evaluate, step, z0, (jnp.asarray(1.0), jnp.zeros(m_qp, bool)), lo, hi, maxiter=self.maxiter,
+                ls_maxiter=20, merit=merit)
         ok = jnp.all(jnp.isfinite(s.u)) & jnp.isfinite(s.merit)
         hmax = s.aux[5]
         scale = 1.0 + jnp.max(jnp.abs(jnp.where(jnp.isfinite(s.aux[2]), s.aux[2], 0.0)))
@@ -320,7 +335,47 @@ class NMPC(Controller):
         status = RES.select((~ok, RES.NONFINITE), (~feasible, RES.INFEASIBLE), default=s.status)
         u = fallback(ok, s.u.reshape(prob.u_shape), u_ref, prob.u_min, prob.u_max)
         return NMPCSolution(**self._common(u, s.aux[3], s.success & feasible & ok, status, ~ok, s.iterations),
-                            qp_iterations=s.qp_iterations, projected_gradient=s.kkt)
+                            qp_iterations=s.qp_iterations, projected_gradient=s.kkt), s.carry[1]
+
+
+def _constrained_active_set(prob, z, act, lo, hi):
+    """The active set of the constrained NMPC at its solution ``z`` (for the implicit derivatives).
+
+    ``act``: the working set of the last converged QP of :meth:`NMPC._solve_constrained`,
+    rows of ``[A_qp; I; -I]`` with A_qp = [hard rows; soft rows | -I on eps] and the box on
+    (d, eps). Returns (free [n], eq [m], weight [m]) over the rows of ``con.with_rate_rows``:
+
+    * an input entry on its bound (to 1e-9 of the box width, as the unconstrained path) is fixed;
+    * a hard row in the working set is an equality;
+    * a soft row in the working set with its eps at 0 is exactly at its bound: an equality;
+      with eps > 0 it is violated and enters the cost as rho_i g_i (``weight``);
+    * all other rows are inactive.
+    """
+    n = z.shape[0]
+    Rw = con.with_rate_rows(prob, con.rows(prob))
+    hard_i, soft_i = np.flatnonzero(Rw.hard), np.flatnonzero(Rw.soft)
+    nh, ns = hard_i.size, soft_i.size
+    span = jnp.maximum(hi - lo, 1.0)
+    free = (z > lo + 1e-9 * span) & (z < hi - 1e-9 * span)
+    act_rows = act[:nh + ns]
+    eps_at_0 = act[nh + ns + (n + ns) + n:]  # lower bounds of eps
+    soft_act = act_rows[nh:]
+    eq = jnp.zeros(Rw.m, bool).at[hard_i].set(act_rows[:nh]).at[soft_i].set(soft_act & eps_at_0)
+    viol = jnp.zeros(Rw.m, bool).at[soft_i].set(soft_act & ~eps_at_0)
+    weight = jnp.where(viol, jnp.asarray(Rw.weight), 0.0)
+    return free, eq, weight
+
+
+def _implicit_rows(z, params):
+    """The rows of ``con.with_rate_rows`` at the flat inputs z, as in ``NMPC._solve_constrained``."""
+    prob, x, u_ref, y_ref, w, theta, u_prev = params
+    w = prob.w if w is None else w
+    xs, _ = substep_states(prob.model, x, z.reshape(prob.u_shape), w, theta, prob.Td, prob.n_sub)
+    ys = jax.vmap(prob.model.output)(xs)
+    rows = con.values(prob, con.rows(prob), xs, ys)
+    if prob.du_max is not None:
+        rows = jnp.concatenate([rows, con.rate_values(prob, z, _u_prev(prob, u_prev, u_ref.reshape(-1)))])
+    return rows
 
 
 def _implicit_cost(z, params):
