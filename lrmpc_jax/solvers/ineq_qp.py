@@ -183,17 +183,17 @@ def _kkt_active(P, q, CS, dS, slot, run=None):
     n = P.shape[0]
     N = jnp.where(slot[None, :], CS.T, 0.0)  # [n, n], column j = c_{act[j]}
     dS = jnp.where(slot, dS, 0.0)
-    K = jnp.block([[P, N], [N.T, -jnp.diag(jnp.where(slot, 0.0, 1.0))]])
+    dd = jnp.where(slot, 0.0, 1.0)  # K = [[P, N], [N^T, -diag(dd)]]
     rhs = jnp.concatenate([-q, dS])
+    run = jnp.asarray(True) if run is None else run
+
+    def matvec(v):
+        return jnp.concatenate([P @ v[:n] + N @ v[n:], N.T @ v[:n] - dd * v[n:]])
+
     # the derivative is the implicit one, d sol = K^-1 (d rhs - dK sol) (custom_linear_solve);
-    # the factorisation runs lane by lane under vmap (see _lu_solve_refined)
-    if run is None:
-        solve = lambda _, r: _lu_solve_seq(K, r)
-        tsolve = lambda _, r: _lu_solve_seq(K.T, r)
-    else:
-        solve = lambda _, r: _lu_solve_seq_run(K, r, run)
-        tsolve = lambda _, r: _lu_solve_seq_run(K.T, r, run)
-    sol = lax.custom_linear_solve(lambda v: K @ v, rhs, solve=solve, transpose_solve=tsolve)
+    # K is assembled and factorised lane by lane under vmap (see _kkt_lane), never for a whole batch
+    sol = lax.custom_linear_solve(matvec, rhs, solve=lambda _, r: _kkt_lane(P, N, dd, r, run),
+                                  transpose_solve=lambda _, r: _kkt_lane(P.T, N, dd, r, run))
     return sol[:n], jnp.where(slot, sol[n:], 0.0)
 
 
@@ -329,13 +329,19 @@ def sequential_vmap(fun, batch_mode: str = "auto"):
     return f
 
 
+def _kkt_lane_impl(P, N, dd, r, run):
+    """[[P, N], [N^T, -diag(dd)]]^-1 r for one lane (``run`` False: zeros, nothing factorised)."""
+    def solve(_):
+        K = jnp.block([[P, N], [N.T, -jnp.diag(dd)]])
+        return _lu_solve_refined(K, r)
+
+    return lax.cond(run, solve, lambda _: jnp.zeros_like(r), None)
+
+
 #: under vmap, one LU per lane (lax.map on CPU): jaxlib 0.10's batched LAPACK kernels (getrf, trsm)
 #: fan the batch out over XLA's intra-op thread pool and wait on it, which stalls (minutes) when
 #: several such calls run at once from the pool's own threads (a vmapped batch of ~40+ solves)
-_lu_solve_seq = sequential_vmap(_lu_solve_refined)
-#: the same with a ``run`` flag: False skips the factorisation (a lane a vmapped select discards)
-_lu_solve_seq_run = sequential_vmap(
-    lambda K, r, run: lax.cond(run, lambda _: _lu_solve_refined(K, r), lambda _: jnp.zeros_like(r), None))
+_kkt_lane = sequential_vmap(_kkt_lane_impl)
 
 
 def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12,
