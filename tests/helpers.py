@@ -234,3 +234,16 @@ def nmpc_cost_and_fd_grad(prob, x, u_ref, y_ref, h=1e-3):
         return C[0], (8 * (p1 - m1) - (p2 - m2)) / (12 * h)
 
     return fg
+
+
+def random_ineq_qp(rng, n, m, p_shift=0.1):
+    """A random strictly convex QP ``(P, q, A, b, lo, hi)`` with general rows and a box
+    (P = M M^T + p_shift I); the draws in this order: M, q, A, b, lo, hi."""
+    M = rng.normal(size=(n, n))
+    P = M @ M.T + p_shift * np.eye(n)
+    q = rng.normal(scale=3.0, size=n)
+    A = rng.normal(size=(m, n))
+    b = rng.uniform(-0.5, 1.5, m)
+    lo = -rng.uniform(0.2, 1.5, n)
+    hi = rng.uniform(0.2, 1.5, n)
+    return P, q, A, b, lo, hi

@@ -28,6 +28,8 @@ the finite-difference step.
 Printed lines ``[fd] ...`` give the max relative error of each comparison (``-s``).
 """
 
+import functools
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -51,6 +53,7 @@ from lrmpc_jax.tuning import (
 )
 
 from . import test_mimo as T
+from .helpers import random_ineq_qp
 
 NP = T.NP
 FD_H = 1e-6
@@ -101,15 +104,7 @@ QP_SEEDS = (1, 34, 47)  # instances with >= 2 active rows of A and >= 1 active b
 
 
 def _random_qp(seed):
-    rng = np.random.default_rng(seed)
-    M = rng.normal(size=(QP_N, QP_N))
-    P = M @ M.T + 0.5 * np.eye(QP_N)
-    q = rng.normal(scale=3.0, size=QP_N)
-    A = rng.normal(size=(QP_M, QP_N))
-    b = rng.uniform(-0.5, 1.5, QP_M)
-    lo = -rng.uniform(0.2, 1.5, QP_N)
-    hi = rng.uniform(0.2, 1.5, QP_N)
-    return P, q, A, b, lo, hi
+    return random_ineq_qp(np.random.default_rng(seed), QP_N, QP_M, p_shift=0.5)
 
 
 def _qp_full(P, q, A, b, lo, hi):
@@ -370,9 +365,11 @@ def _nmpc_structure(prob, x, u_ref, y_ref, u_prev, u, rho):
     return int((~free).sum()), int(act.sum()), int(viol.sum())
 
 
-def _nmpc_case_fns(prob):
+@functools.cache
+def _nmpc_case_fns():
     """Value and value-and-gradient (w.r.t. the problem data, x, u_ref, y_ref, u_prev) of a
-    weighted sum of the inputs of the constrained NMPC (jitted once per constraint layout)."""
+    weighted sum of the inputs of the constrained NMPC (one pair of jitted functions for every
+    case: the problem is an argument, so cases with one constraint layout share a compilation)."""
     wts = jnp.asarray(np.random.default_rng(2).normal(size=(NP, 2)))
 
     def scalar(p, x, u_ref, y_ref, u_prev):
@@ -392,7 +389,7 @@ def test_constrained_nmpc_gradients_through_active_sets(name, rho, k, expect):
     import dataclasses
 
     prob = T.make(R=np.diag([0.5, 0.3]), x_max=T.XMAX, **({} if rho is None else {"x_soft": [rho, rho]}))
-    val, vg = _nmpc_case_fns(prob)
+    val, vg = _nmpc_case_fns()
     x, u_ref, y_ref, u_prev = (jnp.asarray(a) for a in T.CON_CASES[k])
     (_, sol), (gp, gx, gu, gy, gup) = vg(prob, x, u_ref, y_ref, u_prev)
     assert bool(sol.converged), int(sol.status)

@@ -31,6 +31,8 @@ from lrmpc_jax.solvers.admm_qp import solve_qp_admm, solve_qp_admm_core
 from lrmpc_jax.solvers.ineq_qp import IneqQPSolution, active_rows, solve_qp, solve_qp_core
 from lrmpc_jax.solvers.qp import solve_box_qp
 
+from .helpers import random_ineq_qp
+
 N_SMALL, M_SMALL = 4, 6  # one shape for all enumeration tests (one compilation)
 KINDS = ["plain", "duplicate", "pinned", "inf", "weak", "bound_rows"]
 SEEDS_PER_KIND = 7
@@ -85,13 +87,7 @@ def enumerate_qp(P, q, A, b, lo, hi, tol=1e-9):
 
 
 def random_qp(rng, n=N_SMALL, m=M_SMALL, kind="plain"):
-    M = rng.normal(size=(n, n))
-    P = M @ M.T + 0.1 * np.eye(n)
-    q = rng.normal(scale=3.0, size=n)
-    A = rng.normal(size=(m, n))
-    b = rng.uniform(-0.5, 1.5, m)
-    lo = -rng.uniform(0.2, 1.5, n)
-    hi = rng.uniform(0.2, 1.5, n)
+    P, q, A, b, lo, hi = random_ineq_qp(rng, n, m)
     if kind == "duplicate":  # duplicated and scaled copies of a row
         A[1], b[1] = A[0], b[0]
         A[2], b[2] = 2 * A[0], 2 * b[0]
