@@ -47,9 +47,12 @@ and multipliers are recomputed by one differentiable KKT solve on the final
 active set::
 
     [ P     N_S ] [ z   ]   [ -q  ]
-    [ N_S^T  0  ] [ u_S ] = [ d_S ]        (LU, one step of iterative refinement)
+    [ N_S^T  0  ] [ u_S ] = [ d_S ]
 
-so gradients through the solver equal implicit differentiation of the KKT
+solved by the search's own factors (P = L L^T and the QR factors of L^-1 N_S give the
+Schur complement N_S^T P^-1 N_S = R^T R: four n x n triangular solves, no factorisation
+of the KKT matrix) with one step of iterative refinement. The solve is a
+``lax.custom_linear_solve`` of this system, so gradients through the solver equal implicit differentiation of the KKT
 conditions with the active set held fixed (as :func:`lrmpc_jax.solvers.qp.solve_box_qp`).
 
 Status is reported, never raised: ``converged``, ``infeasible``, ``iterations``,
@@ -176,9 +179,10 @@ def _gather_rows(A, b, lo, hi, idx):
     return jnp.where(is_a[:, None], A[i_a], rows_b), jnp.where(is_a, b[i_a], d_b)
 
 
-def _kkt_active(P, q, CS, dS, slot, run=None):
+def _kkt_active(P, q, CS, dS, slot, factors, run=None):
     """Differentiable solve of the equality-constrained KKT system of the active slots
     (``CS`` [n, n]: row j the normal of slot j, ``dS`` its right-hand side; ``slot`` the used slots;
+    ``factors`` = (L, Q, R) of the search, see :func:`_kkt_factored_impl`;
     ``run`` False: the factorisation is skipped and the solution is zero)."""
     n = P.shape[0]
     N = jnp.where(slot[None, :], CS.T, 0.0)  # [n, n], column j = c_{act[j]}
@@ -186,42 +190,18 @@ def _kkt_active(P, q, CS, dS, slot, run=None):
     dd = jnp.where(slot, 0.0, 1.0)  # K = [[P, N], [N^T, -diag(dd)]]
     rhs = jnp.concatenate([-q, dS])
     run = jnp.asarray(True) if run is None else run
+    L, Qf, Rf = (lax.stop_gradient(f) for f in factors)
 
     def matvec(v):
         return jnp.concatenate([P @ v[:n] + N @ v[n:], N.T @ v[:n] - dd * v[n:]])
 
     # the derivative is the implicit one, d sol = K^-1 (d rhs - dK sol) (custom_linear_solve);
-    # K is assembled and factorised lane by lane under vmap (see _kkt_lane), never for a whole batch
-    sol = lax.custom_linear_solve(matvec, rhs, solve=lambda _, r: _kkt_lane(P, N, dd, r, run),
-                                  transpose_solve=lambda _, r: _kkt_lane(P.T, N, dd, r, run))
+    # K^-1 by the search's factors lane by lane under vmap (see _kkt_factored), K is symmetric
+    def solve(_, r):
+        return _kkt_factored(P, N, dd, L, Qf, Rf, slot, r, run)
+
+    sol = lax.custom_linear_solve(matvec, rhs, solve=solve, transpose_solve=solve)
     return sol[:n], jnp.where(slot, sol[n:], 0.0)
-
-
-def _pivots_to_permutation(piv):
-    """The row permutation of LAPACK's pivots (the swaps i <-> piv[i] in turn), a loop unrolled by
-    16: ``lax.linalg.lu``'s plain loop costs more in per-iteration overhead than the factorisation."""
-    def swap(i, perm):
-        j = piv[i]
-        pi, pj = perm[i], perm[j]
-        return perm.at[j].set(pi).at[i].set(pj)
-
-    n = piv.shape[0]
-    return lax.fori_loop(0, n, swap, jnp.arange(n, dtype=piv.dtype), unroll=min(n, 16) or 1)
-
-
-def _lu_solve_refined(K, rhs):
-    """K^-1 rhs by LU with one step of iterative refinement (the row permutation built once,
-    ``lu_solve`` would rebuild it from the pivots by a loop at each of its two calls)."""
-    lu, piv, _ = lax.linalg.lu(K)
-    perm = _pivots_to_permutation(piv)
-
-    def lu_solve_(r):
-        x = r[perm][:, None]
-        x = lax.linalg.triangular_solve(lu, x, left_side=True, lower=True, unit_diagonal=True)
-        return lax.linalg.triangular_solve(lu, x, left_side=True, lower=False)[:, 0]
-
-    sol = lu_solve_(rhs)
-    return sol + lu_solve_(rhs - K @ sol)
 
 
 class _Search(NamedTuple):
@@ -232,6 +212,9 @@ class _Search(NamedTuple):
     infeasible: jax.Array
     z_last: jax.Array
     chol_ok: jax.Array
+    L: jax.Array  # Cholesky factor of P
+    Q: jax.Array  # the active normals' QR factors in w coordinates (see _State)
+    R: jax.Array
 
 
 def active_rows(sol: IneqQPSolution):
@@ -329,19 +312,39 @@ def sequential_vmap(fun, batch_mode: str = "auto"):
     return f
 
 
-def _kkt_lane_impl(P, N, dd, r, run):
-    """[[P, N], [N^T, -diag(dd)]]^-1 r for one lane (``run`` False: zeros, nothing factorised)."""
+def _kkt_factored_impl(P, N, dd, L, Qf, Rf, slot, r, run):
+    """[[P, N], [N^T, -diag(dd)]]^-1 r for one lane from the search's factors, without factorising K.
+
+    With P = L L^T and the active normals in w coordinates L^-1 N = Qf[:, :k] R (the search's
+    QR factors, slot order), the Schur complement N^T P^-1 N is R^T R, so
+    y = (R^T R)^-1 (R^T Qf^T L^-1 r1 - r2) on the slots (y = -r2 on the unused ones) and
+    x = L^-T (L^-1 r1 - Qf R y): four n x n triangular solves instead of an LU of the 2n x 2n K.
+    One step of iterative refinement with K itself (``run`` False: zeros, nothing solved).
+    """
+    n = P.shape[0]
+    Rm = jnp.where(slot[:, None] & slot[None, :], Rf, 0.0)
+    Rs = Rm + jnp.diag(jnp.where(slot, 0.0, 1.0))
+
+    def apply_inv(r):
+        r1, r2 = r[:n], r[n:]
+        a = solve_triangular(L, r1, lower=True)
+        ry = jnp.where(slot, Rm.T @ (Qf.T @ a), 0.0) - r2
+        y = solve_triangular(Rs, solve_triangular(Rs, ry, lower=False, trans=1), lower=False)
+        x = solve_triangular(L, a - Qf @ (Rm @ jnp.where(slot, y, 0.0)), lower=True, trans=1)
+        return jnp.concatenate([x, y])
+
     def solve(_):
-        K = jnp.block([[P, N], [N.T, -jnp.diag(dd)]])
-        return _lu_solve_refined(K, r)
+        sol = apply_inv(r)
+        Ks = jnp.concatenate([P @ sol[:n] + N @ sol[n:], N.T @ sol[:n] - dd * sol[n:]])
+        return sol + apply_inv(r - Ks)
 
     return lax.cond(run, solve, lambda _: jnp.zeros_like(r), None)
 
 
-#: under vmap, one LU per lane (lax.map on CPU): jaxlib 0.10's batched LAPACK kernels (getrf, trsm)
+#: under vmap, one lane at a time (lax.map on CPU): jaxlib 0.10's batched LAPACK kernels (trsm)
 #: fan the batch out over XLA's intra-op thread pool and wait on it, which stalls (minutes) when
 #: several such calls run at once from the pool's own threads (a vmapped batch of ~40+ solves)
-_kkt_lane = sequential_vmap(_kkt_lane_impl)
+_kkt_factored = sequential_vmap(_kkt_factored_impl)
 
 
 def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12,
@@ -371,19 +374,20 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     warm_ = jnp.zeros(M, bool) if warm_active is None else sg(jnp.asarray(warm_active, bool))
 
     def search(Ps, qs, As, bs, los, his, run_, warm_):  # the active-set loop (no derivatives needed)
-        C, d = stack_constraints(As, bs, los, his)
         # every row scaled to a unit largest entry: a row and c * row (c > 0) are one constraint, and the
         # search's thresholds (dependency, ratio test) then do not depend on how a row was scaled (rows of
         # norm 1e-160 or 1e160 used to underflow/overflow them). Only the active set leaves the search; the
         # final KKT solve below uses the rows as given.
-        cmax = jnp.max(jnp.abs(C), axis=1)
-        cscale = jnp.where(cmax > 0, cmax, 1.0)
-        C, d = C / cscale[:, None], d / cscale
+        # (the bound rows +-e_j have unit largest entry already)
+        amax = jnp.max(jnp.abs(As), axis=1, initial=0.0)
+        ascale = jnp.where(amax > 0, amax, 1.0)
+        d = jnp.concatenate([bs / ascale, his, -los])
         L = jnp.linalg.cholesky(Ps)
         # [M, n] rows L^-1 c_i, as C L^-T: one n x n triangular solve and a matmul (a triangular
-        # solve with M right-hand sides costs ~10x more on CPU); only the active set leaves the search
+        # solve with M right-hand sides costs ~10x more on CPU); the bound rows' L^-1 (+-e_j) are
+        # +-columns of L^-1, so only A needs the matmul; only the active set leaves the search
         Linv = solve_triangular(L, jnp.eye(n, dtype=dtype), lower=True)
-        Ch = C @ Linv.T
+        Ch = jnp.concatenate([(As / ascale[:, None]) @ Linv.T, Linv.T, -Linv.T])
         qh = Linv @ qs
         nrm = jnp.linalg.norm(Ch, axis=1)
         nrm_safe = jnp.where(nrm > 0, nrm, 1.0)
@@ -447,24 +451,27 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             act = jnp.where(add, act_add, jnp.where(drop, act_drop, st.act))
             u = jnp.where(add, u_add, jnp.where(drop, u_drop, u))
             k = st.k + add.astype(st.k.dtype) - drop.astype(st.k.dtype)
-            # update the factorisation. add: one Householder reflection zeroes dv[k+1:]
-            x = d2
-            xn = jnp.sqrt(nz)
-            alpha = -jnp.where(x[kk] >= 0, 1.0, -1.0) * xn
-            v = x - alpha * (ar == kk)
-            vv = jnp.where(add, v @ v, 1.0)
-            Q_add = Q - (2.0 / vv) * jnp.outer(Q @ v, v)
-            R_add = Rm.at[:, kk].set(jnp.where(ar < kk, dv, jnp.where(ar == kk, alpha, 0.0)))
+            # update the factorisation (one branch per step: nothing, add or drop).
+            def grow(QR):
+                # add: one Householder reflection zeroes dv[k+1:]
+                Q, Rm = QR
+                xn = jnp.sqrt(nz)
+                alpha = -jnp.where(d2[kk] >= 0, 1.0, -1.0) * xn
+                v = d2 - alpha * (ar == kk)
+                vv = v @ v
+                vv = jnp.where(vv > 0, vv, 1.0)
+                Q_add = Q - (2.0 / vv) * jnp.outer(Q @ v, v)
+                return Q_add, Rm.at[:, kk].set(jnp.where(ar < kk, dv, jnp.where(ar == kk, alpha, 0.0)))
 
-            # drop: remove column l of R (upper Hessenberg after the shift), re-triangularise by QR
-            def redo(_):
+            def redo(QR):
+                # drop: remove column l of R (upper Hessenberg after the shift), re-triangularise by QR
+                Q, Rm = QR
                 Rsh = jnp.where((src < n)[None, :], Rm[:, jnp.minimum(src, n - 1)], 0.0)
                 Qt, Rt = jnp.linalg.qr(Rsh)
                 return Q @ Qt, jnp.triu(Rt)
 
-            Q_drop, R_drop = lax.cond(drop, redo, lambda _: (Q, Rm), None)
-            Q = jnp.where(add, Q_add, Q_drop)
-            Rm = jnp.where(add, R_add, R_drop)
+            branch = jnp.where(add, 1, jnp.where(drop, 2, 0))
+            Q, Rm = lax.switch(branch, (lambda QR: QR, grow, redo), (Q, Rm))
             p_next = jnp.where(add | ~moving, -1, p)
             up_next = jnp.where(add | ~moving, 0.0, up)
             return _State(w, act, u, k, p_next, up_next, Q, Rm, st.it + moving.astype(st.it.dtype), finished | infeasible,
@@ -479,15 +486,17 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
         st = lax.while_loop(cond, body, st0)
         z_last = jnp.clip(solve_triangular(L.T, st.w, lower=False), los, his)
         z_last = jnp.where(jnp.isfinite(z_last), z_last, jnp.clip(jnp.zeros(n, dtype), los, his))
-        return _Search(st.act, st.k, st.it, st.done, st.infeasible, z_last, jnp.all(jnp.isfinite(L)))
+        return _Search(st.act, st.k, st.it, st.done, st.infeasible, z_last, jnp.all(jnp.isfinite(L)), L, st.Q, st.R)
 
     def search_or_skip(Ps, qs, As, bs, los, his, run_, warm_):
         # a lane that is not run skips the whole search (factorisations included): with lanes in
         # sequence this cond is a real branch, so a vmapped select that discards the lane costs ~nothing
         def skip(_):
             i32 = jnp.int32
+            eye = jnp.eye(n, dtype=dtype)
             return _Search(-jnp.ones(n, i32), jnp.asarray(0, i32), jnp.asarray(0, i32), jnp.asarray(False),
-                           jnp.asarray(False), jnp.clip(jnp.zeros(n, dtype), los, his), jnp.asarray(True))
+                           jnp.asarray(False), jnp.clip(jnp.zeros(n, dtype), los, his), jnp.asarray(True), eye, eye,
+                           jnp.zeros((n, n), dtype))
 
         return lax.cond(run_, lambda _: search(Ps, qs, As, bs, los, his, run_, warm_), skip, None)
 
@@ -499,7 +508,8 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     CS, dS = _gather_rows(A, b, lo, hi, jnp.where(slot, st.act, 0))  # the active rows of [A; I; -I]
     cmax = sg(jnp.max(jnp.abs(CS), axis=1))  # the search's row scaling (constant for the derivatives)
     cscale = jnp.where(cmax > 0, cmax, 1.0)
-    z, uS = _kkt_active(P, q, CS / cscale[:, None], dS / cscale, slot, None if run is None else run_)
+    z, uS = _kkt_active(P, q, CS / cscale[:, None], dS / cscale, slot, (st.L, st.Q, st.R),
+                        None if run is None else run_)
     uS = uS / cscale  # multipliers of the rows as given
     uM = jnp.zeros(M, dtype).at[jnp.where(slot, st.act, M)].add(uS, mode="drop")
     actM = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")

@@ -57,6 +57,7 @@ from jax import lax
 
 from .. import _checks
 from .. import _results as RES
+from .batching import sequential_lanes
 from .linesearch import GoldenResult, golden_section, grid_search
 from .qp import QPSolution, solve_box_qp_core
 
@@ -327,6 +328,31 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     """
     if search not in SEARCHES:
         raise ValueError(f"`search` must be one of {SEARCHES}, got {search!r}")
+    if G is None:
+        return _rrls_core(A, b, C, V, W, gamma, lo, hi, z0, iterations=iterations, search=search,
+                          qp_maxiter=qp_maxiter, tol=tol)
+    # with general rows, a vmapped batch runs its lanes in sequence on CPU (each lane only its
+    # own active-set iterations and its own branch: hard-case lanes skip the search); the
+    # derivatives are those of the vectorised function (see lrmpc_jax.solvers.batching)
+    soft_ = None if soft is None else np.asarray(soft, bool)
+    z0 = jnp.zeros(A.shape[1], jnp.result_type(A)) if z0 is None else z0
+
+    def lane_with(branch):
+        def lane(A, b, C, V, W, gamma, lo, hi, z0, G, h, rho):
+            return _rrls_core(A, b, C, V, W, gamma, lo, hi, z0, iterations=iterations, search=search,
+                              qp_maxiter=qp_maxiter, tol=tol, G=G, h=h, soft=soft_, rho=rho, branch=branch)
+        return lane
+
+    # derivatives: by the select form (a cond with a batched predicate would put stop_gradient on
+    # tangents when JAX batches the linearised rule, which reverse mode cannot transpose)
+    return sequential_lanes(lane_with("cond"), diff_fun=lane_with("select"))(
+        A, b, C, V, W, jnp.asarray(gamma), lo, hi, z0, G, h, rho)
+
+
+def _rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations, search, qp_maxiter, tol, G=None, h=None,
+               soft=None, rho=None, branch: str = "cond") -> RRLSSolution:
+    """:func:`rrls_core` for one problem (the vectorised implementation); ``branch="select"``: the
+    hard-case / interior choice as a select of both branches instead of a ``lax.cond``."""
     if iterations is None:
         iterations = 12 if search == "grid" else 40
     n = A.shape[1]
@@ -348,8 +374,13 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     z_lo = lax.stop_gradient(qp_lo.z)
 
     def edge():
-        return GoldenResult(t_lo, J_lo, t_lo, t_lo, jnp.asarray(True), jnp.asarray(False), jnp.asarray(0, jnp.int32))
+        return GoldenResult(t_lo, lax.stop_gradient(J_lo), t_lo, t_lo, jnp.asarray(True), jnp.asarray(False),
+                            jnp.asarray(0, jnp.int32))
 
+    # the search only locates lambda* (its result enters below through stop_gradient): it runs on
+    # constants, so no derivative flows into its loops (reverse mode could not transpose them)
+    sg = lax.stop_gradient
+    prep_s = prep._replace(**{f: sg(getattr(prep, f)) for f in prep._fields if f != "soft"})
     if search == "secant":
         # rigorous upper end: J(lambda) >= lambda gamma^2 and J(lambda*) <= J(lambda_lo)
         g_lo = prep.scale * HARD_CASE_EPS
@@ -358,30 +389,31 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
         g_hi = jnp.where(jnp.isfinite(g_hi), g_hi, prep.scale * 1e300)
         m_lo = _mu_norm(prep, qp_lo)
         psi_lo = 1.0 / jnp.maximum(m_lo, tiny) - 0.5 / jnp.sqrt(jnp.maximum(prep.gamma2, tiny))
-        sr = _secant_search(prep, lo, hi, lax.stop_gradient(g_lo), lax.stop_gradient(g_hi),
+        sr = _secant_search(prep_s, sg(lo), sg(hi), lax.stop_gradient(g_lo), lax.stop_gradient(g_hi),
                             lax.stop_gradient(psi_lo), z_lo, skip, maxiter=iterations, qp_maxiter=qp_maxiter,
                             rtol=tol)
         res = GoldenResult(jnp.where(skip, t_lo, sr.x), jnp.asarray(jnp.nan), jnp.where(skip, t_lo, sr.lower),
                            jnp.where(skip, t_lo, sr.upper), skip, sr.at_upper & ~skip, sr.evaluations)
     else:
+        lo_s, hi_s, z0_s = sg(lo), sg(hi), sg(z0)
         # rigorous upper bracket: J(lambda) >= lambda gamma^2  =>  lambda* <= J(lambda_0)/gamma^2
-        _, J0, lam0 = _lower_level(prep, lo, hi, jnp.asarray(0.0), z0, qp_maxiter)
-        lam_hi = J0 / jnp.maximum(prep.gamma2, tiny)
-        t_hi = jnp.log(jnp.maximum((lam_hi - prep.sigma1) / prep.scale, 1.0)) + 1e-3
+        _, J0, lam0 = _lower_level(prep_s, lo_s, hi_s, jnp.asarray(0.0), z0_s, qp_maxiter)
+        lam_hi = J0 / jnp.maximum(prep_s.gamma2, tiny)
+        t_hi = jnp.log(jnp.maximum((lam_hi - prep_s.sigma1) / prep_s.scale, 1.0)) + 1e-3
         t_hi = jnp.where(jnp.isfinite(t_hi), jnp.minimum(t_hi, 700.0), 700.0)
 
         def f(t):
-            return _lower_level(prep, lo, hi, t, z0, qp_maxiter)[1]
+            return _lower_level(prep_s, lo_s, hi_s, t, z0_s, qp_maxiter)[1]
 
         def search_fn():
             if search == "golden":
                 # thread the QP solution through the search: neighbouring lambdas share
                 # their active set, so each warm-started QP takes ~1 iteration
                 def f_warm(t, z_prev):
-                    qp, J, _ = _lower_level(prep, lo, hi, t, z_prev, qp_maxiter)
+                    qp, J, _ = _lower_level(prep_s, lo_s, hi_s, t, z_prev, qp_maxiter)
                     return J, lax.stop_gradient(qp.z)
 
-                return golden_section(f_warm, t_lo, t_hi, iterations=iterations, f_lower=J_lo, carry=z_lo)
+                return golden_section(f_warm, t_lo, t_hi, iterations=iterations, f_lower=sg(J_lo), carry=z_lo)
             return grid_search(f, t_lo, t_hi, iterations=iterations)
 
         res = lax.cond(skip, edge, search_fn)
@@ -415,7 +447,10 @@ def rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations: Optional[int
     def at_edge():
         return qp_lo, J_lo, lam_lo
 
-    qp, J, lam = lax.cond(hard, at_edge, interior)
+    if branch == "cond":
+        qp, J, lam = lax.cond(hard, at_edge, interior)
+    else:  # both branches and a select (what vmap makes of the cond), see rrls_core
+        qp, J, lam = jax.tree_util.tree_map(lambda a, b: jnp.where(hard, a, b), at_edge(), interior())
     lam = jnp.where(hard, prep.sigma1, lam)
     at_upper = res.at_upper & ~degenerate
     finite = jnp.all(jnp.isfinite(qp.z)) & jnp.isfinite(J)
