@@ -157,6 +157,7 @@ class _State(NamedTuple):
     up: jax.Array  # its partial multiplier
     Q: jax.Array  # [n, n] orthogonal, N_S = Q[:, :k] R[:k, :k] (N_S: active normals in w coordinates)
     R: jax.Array  # [n, n] upper triangular, columns >= k zero
+    Ri: jax.Array  # [n, n] inverse of R on the active slots with a unit diagonal elsewhere
     it: jax.Array
     done: jax.Array
     infeasible: jax.Array
@@ -276,7 +277,14 @@ def _warm_start(st0, Ch, qh, d, nrm, guess, dep_tol, rounds: int = 4):
     w = -qh - Ch[jnp.where(slot, act, 0)].T @ u
     sel = lambda a, b: jnp.where(ok, a, b)
     return st0._replace(w=sel(w, st0.w), act=sel(act, st0.act), u=sel(u, st0.u), k=sel(k, st0.k),
-                        Q=sel(Q, st0.Q), R=sel(Rm, st0.R))
+                        Q=sel(Q, st0.Q), R=sel(Rm, st0.R), Ri=sel(_unit_inverse(Rm, slot), st0.Ri))
+
+
+def _unit_inverse(Rm, slot):
+    """The inverse of the upper triangular ``Rm`` on the ``slot`` block, with a unit diagonal elsewhere."""
+    n = Rm.shape[0]
+    Rs = jnp.where(slot[:, None] & slot[None, :], Rm, 0.0) + jnp.diag(jnp.where(slot, 0.0, 1.0))
+    return solve_triangular(Rs, jnp.eye(n, dtype=Rm.dtype), lower=False)
 
 
 def sequential_vmap(fun, batch_mode: str = "auto"):
@@ -387,7 +395,8 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
         # solve with M right-hand sides costs ~10x more on CPU); the bound rows' L^-1 (+-e_j) are
         # +-columns of L^-1, so only A needs the matmul; only the active set leaves the search
         Linv = solve_triangular(L, jnp.eye(n, dtype=dtype), lower=True)
-        Ch = jnp.concatenate([(As / ascale[:, None]) @ Linv.T, Linv.T, -Linv.T])
+        Cha = (As / ascale[:, None]) @ Linv.T
+        Ch = jnp.concatenate([Cha, Linv.T, -Linv.T])
         qh = Linv @ qs
         nrm = jnp.linalg.norm(Ch, axis=1)
         nrm_safe = jnp.where(nrm > 0, nrm, 1.0)
@@ -403,7 +412,8 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             slot = ar < st.k
             is_act = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
             # 1. choose the row to add (or continue with the one in progress)
-            s = Ch @ st.w - d
+            zw = Linv.T @ st.w  # the bound rows' values (z itself): no product with their rows of Ch
+            s = jnp.concatenate([Cha @ st.w, zw, -zw]) - d
             thr = tol * (nrm * (1.0 + jnp.linalg.norm(st.w)) + dabs)
             viol = (s > thr) & ~is_act
             score = jnp.where(viol, s / nrm_safe, -jnp.inf)
@@ -418,8 +428,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             dv = Q.T @ cp
             d2 = jnp.where(slot, 0.0, dv)
             dw = -(Q @ d2)
-            Rs = jnp.where(slot[:, None] & slot[None, :], Rm, 0.0) + jnp.diag(jnp.where(slot, 0.0, 1.0))
-            dr = -jnp.where(slot, solve_triangular(Rs, jnp.where(slot, dv, 0.0), lower=False), 0.0)
+            dr = -jnp.where(slot, st.Ri @ jnp.where(slot, dv, 0.0), 0.0)  # -R^-1 dv on the slots
             nz = d2 @ d2
             dependent = jnp.sqrt(nz) <= dep_tol * nrm[p]
             # 3. step lengths
@@ -453,33 +462,39 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             k = st.k + add.astype(st.k.dtype) - drop.astype(st.k.dtype)
             # update the factorisation (one branch per step: nothing, add or drop).
             def grow(QR):
-                # add: one Householder reflection zeroes dv[k+1:]
-                Q, Rm = QR
+                # add: one Householder reflection zeroes dv[k+1:]; R gains column k, and its inverse
+                # the column (e_k - R^-1 r) / alpha (r = dv[:k])
+                Q, Rm, Ri = QR
                 xn = jnp.sqrt(nz)
                 alpha = -jnp.where(d2[kk] >= 0, 1.0, -1.0) * xn
                 v = d2 - alpha * (ar == kk)
                 vv = v @ v
                 vv = jnp.where(vv > 0, vv, 1.0)
                 Q_add = Q - (2.0 / vv) * jnp.outer(Q @ v, v)
-                return Q_add, Rm.at[:, kk].set(jnp.where(ar < kk, dv, jnp.where(ar == kk, alpha, 0.0)))
+                r = jnp.where(ar < kk, dv, 0.0)
+                a_safe = jnp.where(alpha != 0, alpha, 1.0)
+                Ri_add = Ri.at[:, kk].set(((ar == kk) - Ri @ r) / a_safe)
+                return Q_add, Rm.at[:, kk].set(jnp.where(ar < kk, dv, jnp.where(ar == kk, alpha, 0.0))), Ri_add
 
             def redo(QR):
                 # drop: remove column l of R (upper Hessenberg after the shift), re-triangularise by QR
-                Q, Rm = QR
+                Q, Rm, _ = QR
                 Rsh = jnp.where((src < n)[None, :], Rm[:, jnp.minimum(src, n - 1)], 0.0)
                 Qt, Rt = jnp.linalg.qr(Rsh)
-                return Q @ Qt, jnp.triu(Rt)
+                Rt = jnp.triu(Rt)
+                return Q @ Qt, Rt, _unit_inverse(Rt, ar < k)
 
             branch = jnp.where(add, 1, jnp.where(drop, 2, 0))
-            Q, Rm = lax.switch(branch, (lambda QR: QR, grow, redo), (Q, Rm))
+            Q, Rm, Ri = lax.switch(branch, (lambda QR: QR, grow, redo), (Q, Rm, st.Ri))
             p_next = jnp.where(add | ~moving, -1, p)
             up_next = jnp.where(add | ~moving, 0.0, up)
-            return _State(w, act, u, k, p_next, up_next, Q, Rm, st.it + moving.astype(st.it.dtype), finished | infeasible,
+            return _State(w, act, u, k, p_next, up_next, Q, Rm, Ri, st.it + moving.astype(st.it.dtype), finished | infeasible,
                           infeasible)
 
         i32 = jnp.int32
         st0 = _State(-qh, -jnp.ones(n, i32), jnp.zeros(n, dtype), jnp.asarray(0, i32), jnp.asarray(-1, i32),
-                     jnp.asarray(0.0, dtype), jnp.eye(n, dtype=dtype), jnp.zeros((n, n), dtype), jnp.asarray(0, i32),
+                     jnp.asarray(0.0, dtype), jnp.eye(n, dtype=dtype), jnp.zeros((n, n), dtype), jnp.eye(n, dtype=dtype),
+                     jnp.asarray(0, i32),
                      jnp.asarray(False), jnp.asarray(False))
         if warm_active is not None:
             st0 = _warm_start(st0, Ch, qh, d, nrm, warm_ & jnp.isfinite(d) & run_, dep_tol)
