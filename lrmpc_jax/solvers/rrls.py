@@ -377,8 +377,8 @@ def _rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations, search, qp_
         return GoldenResult(t_lo, lax.stop_gradient(J_lo), t_lo, t_lo, jnp.asarray(True), jnp.asarray(False),
                             jnp.asarray(0, jnp.int32))
 
-    # the search only locates lambda* (its result enters below through stop_gradient): it runs on
-    # constants, so no derivative flows into its loops (reverse mode could not transpose them)
+    # the search only locates lambda* (its result enters below through stop_gradient only): it runs
+    # on constants, so no tangent is carried through its loops (same values, same derivatives)
     sg = lax.stop_gradient
     prep_s = prep._replace(**{f: sg(getattr(prep, f)) for f in prep._fields if f != "soft"})
     if search == "secant":
