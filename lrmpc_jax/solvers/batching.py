@@ -24,7 +24,9 @@ from jax import custom_batching, lax
 __all__ = ["sequential_lanes"]
 
 
-def _lanes_rule(fun, batch_mode):
+def lanes_vmap(fun, batch_mode: str = "auto"):
+    """``fun`` whose ``vmap`` runs the lanes in sequence (``lax.map``) on CPU or with ``batch_mode="map"``,
+    in lock-step otherwise; no derivative rule (see :func:`sequential_lanes` for one)."""
     f = custom_batching.custom_vmap(fun)
 
     @f.def_vmap
@@ -58,7 +60,7 @@ def sequential_lanes(fun, batch_mode: str = "auto", diff_fun=None):
         raise ValueError(f"`batch_mode` must be 'auto', 'map' or 'vmap', got {batch_mode!r}")
     if batch_mode == "vmap":
         return fun if diff_fun is None else diff_fun
-    seq = _lanes_rule(fun, batch_mode)
+    seq = lanes_vmap(fun, batch_mode)
     diff_fun = fun if diff_fun is None else diff_fun
 
     @jax.custom_jvp

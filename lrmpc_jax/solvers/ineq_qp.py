@@ -68,11 +68,12 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import custom_batching, lax
+from jax import lax
 from jax.scipy.linalg import solve_triangular
 
 from .. import _checks
 from .. import _results as R_
+from .batching import lanes_vmap
 
 __all__ = ["IneqQPSolution", "stack_constraints", "kkt_residual", "sequential_vmap", "solve_qp_core", "validate_qp",
     "solve_qp", "active_rows"]
@@ -303,21 +304,7 @@ def sequential_vmap(fun, batch_mode: str = "auto"):
         raise ValueError(f"`batch_mode` must be 'auto', 'map' or 'vmap', got {batch_mode!r}")
     if batch_mode == "vmap":
         return fun
-    f = custom_batching.custom_vmap(fun)
-
-    @f.def_vmap
-    def _rule(axis_size, in_batched, *args):
-        if not any(jax.tree_util.tree_leaves(in_batched)):  # (the jvp of a vmapped call asks this)
-            out = f(*args)
-            return out, jax.tree_util.tree_map(lambda _: False, out)
-        if batch_mode == "map" or jax.default_backend() == "cpu":
-            full = tuple(a if bt else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)) for a, bt in zip(args, in_batched))
-            out = lax.map(lambda xs: f(*xs), full)
-        else:
-            out = jax.vmap(fun, in_axes=tuple(0 if bt else None for bt in in_batched))(*args)
-        return out, jax.tree_util.tree_map(lambda _: True, out)
-
-    return f
+    return lanes_vmap(fun, batch_mode)  # the custom_vmap rule shared with sequential_lanes
 
 
 def _kkt_factored_impl(P, N, dd, L, Qf, Rf, slot, r, run):
