@@ -327,6 +327,106 @@ def test_infeasible():
     assert "infeasible" in RESULTS.message(RESULTS.INFEASIBLE)
 
 
+N_DIAG = 2  # trailing diagonal block of the n_diag tests (N_SMALL variables in all)
+_exact_diag = jax.jit(lambda P, q, A, b, lo, hi: solve_qp_core(P, q, A, b, lo, hi, n_diag=N_DIAG))
+_exact_diag_warm = jax.jit(lambda P, q, A, b, lo, hi, g: solve_qp_core(P, q, A, b, lo, hi, warm_active=g,
+                                                                        n_diag=N_DIAG))
+
+
+def diag_block(inst, rng, slack=False):
+    """``inst`` with P = blockdiag(P_11, diag(p_22)) over its last N_DIAG variables; ``slack``: those
+    are slacks of soft rows (a vanishing curvature, a positive linear cost, eps >= 0)."""
+    P, q, A, b, lo, hi = (np.array(v, float) for v in inst)
+    n1 = P.shape[0] - N_DIAG
+    P[:n1, n1:] = P[n1:, :n1] = 0.0
+    P[n1:, n1:] = np.diag(np.full(N_DIAG, 1e-9) if slack else rng.uniform(0.05, 3.0, N_DIAG))
+    if slack:
+        q[n1:], lo[n1:], hi[n1:] = rng.uniform(1.0, 10.0, N_DIAG), 0.0, np.inf
+    return P, q, A, b, lo, hi
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_diagonal_block_vs_enumeration(kind):
+    """``n_diag``: the block factorisation and the start with the diagonal variables' violated bounds
+    active give the brute-force minimiser (and report infeasibility), cold and warm-started."""
+    rng = np.random.default_rng(700 + KINDS.index(kind))
+    checked = 0
+    for i in range(SEEDS_PER_KIND):
+        inst = diag_block(random_qp(rng, kind=kind), rng, slack=i % 3 == 2)
+        ref = enumerate_qp(*inst)
+        plain = _exact(*j(*inst))
+        guess = np.asarray(active_rows(plain)) if ref is not None else rng.random(M_SMALL + 2 * N_SMALL) < 0.5
+        sols = [_exact_diag(*j(*inst))]
+        if i % 3 != 2:  # warm starts with slacks: see test_warm_start_tiny_curvature_false_infeasible
+            sols.append(_exact_diag_warm(*j(*inst), jnp.asarray(guess)))
+        for sol in sols:
+            if ref is None:
+                assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
+                assert np.isfinite(np.asarray(sol.z)).all()
+                continue
+            check_solution(sol, *inst)
+            np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
+            if i % 3 != 2:  # (with 1e-9 curvature the n = 0 factorisation is less accurate than the block one)
+                np.testing.assert_allclose(np.asarray(sol.z), np.asarray(plain.z), atol=1e-9, rtol=0)
+            checked += 1
+    assert checked >= 8
+
+
+@pytest.mark.xfail(strict=True, reason="known bug: warm starts (with or without n_diag) on QPs with "
+                   "1e-9 slack curvature can report INFEASIBLE for a feasible QP")
+def test_warm_start_tiny_curvature_false_infeasible():
+    """Two instances of test_diagonal_block_vs_enumeration (slack-like 1e-9 curvature) where the warm
+    start from the cold solution's active set wrongly reports infeasibility; the brute force and the
+    cold solve find the minimiser."""
+    fails = 0
+    for kind, seed_i in (("pinned", 5), ("weak", 2)):
+        rng = np.random.default_rng(700 + KINDS.index(kind))
+        for i in range(seed_i + 1):
+            inst = diag_block(random_qp(rng, kind=kind), rng, slack=i % 3 == 2)
+        assert enumerate_qp(*inst) is not None
+        guess = np.asarray(active_rows(_exact_diag(*j(*inst))))
+        fails += int(_exact_diag_warm(*j(*inst), jnp.asarray(guess)).status) == RESULTS.INFEASIBLE
+    assert fails == 0
+
+
+def test_diagonal_block_soft_rows_start():
+    """Soft state rows of an MPC QP through slacks (eps >= 0, cost rho'eps): with ``n_diag`` the slacks
+    start at their bound, saving one active-set iteration each; same minimiser as without (and as
+    SLSQP), and the same Jacobian with respect to q."""
+    rng = np.random.default_rng(31)
+    P, q, A, b, lo, hi = mpc_qp(rng, Np=6, nu=2, nx=2)
+    ns = 8
+    soft = rng.choice(A.shape[0], ns, replace=False)
+    n = P.shape[0]
+    Ps = np.block([[P, np.zeros((n, ns))], [np.zeros((ns, n)), 1e-9 * np.eye(ns)]])
+    E = np.zeros((A.shape[0], ns))
+    E[soft, np.arange(ns)] = -1.0
+    As = np.hstack([A, E])
+    bs = b.copy()
+    bs[soft] -= 0.5  # tighter: some soft rows end up violated
+    qs = np.concatenate([q, rng.uniform(0.5, 5.0, ns)])
+    los, his = np.concatenate([lo, np.zeros(ns)]), np.concatenate([hi, np.full(ns, np.inf)])
+    inst = (Ps, qs, As, bs, los, his)
+    plain = solve_qp(*inst)
+    fast = jax.jit(lambda *a: solve_qp_core(*a, n_diag=ns))(*j(*inst))
+    check_solution(plain, *inst)
+    check_solution(fast, *inst)
+    np.testing.assert_allclose(np.asarray(fast.z), np.asarray(plain.z), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(fast.z)[:n], _slsqp(*inst)[:n], atol=1e-5)
+    assert int(fast.iterations) < int(plain.iterations)
+    jq = [jax.jacfwd(lambda qq: solve_qp_core(*j(Ps), qq, *j(As, bs, los, his), n_diag=nd).z)(jnp.asarray(qs))
+          for nd in (0, ns)]
+    np.testing.assert_allclose(np.asarray(jq[1]), np.asarray(jq[0]), atol=1e-9)
+    for bad in (-1, n + ns):
+        with pytest.raises(ValueError, match="n_diag"):
+            solve_qp_core(*j(*inst), n_diag=bad)
+    # a zero curvature in the diagonal block is not positive definite: reported, never NaN
+    Pz = Ps.copy()
+    Pz[-1, -1] = 0.0
+    sz = jax.jit(lambda *a: solve_qp_core(*a, n_diag=ns))(*j(Pz, qs, As, bs, los, his))
+    assert int(sz.status) == RESULTS.NONFINITE and np.isfinite(np.asarray(sz.z)).all()
+
+
 def test_jit_vmap_batch():
     rng = np.random.default_rng(21)
     insts = [random_qp(rng, kind=KINDS[i % len(KINDS)]) for i in range(7)] + infeasible_instances()[:1]

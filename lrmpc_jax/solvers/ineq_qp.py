@@ -225,7 +225,7 @@ def active_rows(sol: IneqQPSolution):
     return jnp.concatenate([sol.active, sol.active_hi, sol.active_lo])
 
 
-def _warm_start(st0, Ch, qh, d, nrm, guess, dep_tol, rounds: int = 4):
+def _warm_start(st0, ch_rows, qh, d, nrm, guess, dep_tol, rounds: int = 4):
     """A dual-feasible start from a guessed active set (Goldfarb & Idnani's method may start at
     the minimiser of any active set whose multipliers are >= 0).
 
@@ -247,7 +247,7 @@ def _warm_start(st0, Ch, qh, d, nrm, guess, dep_tol, rounds: int = 4):
         k = jnp.sum(keep).astype(st0.k.dtype)
         slot = ar < k
         safe = jnp.where(slot, act, 0)
-        N = jnp.where(slot[None, :], Ch[safe].T, 0.0)
+        N = jnp.where(slot[None, :], ch_rows(safe).T, 0.0)
         Q, Rm = jnp.linalg.qr(N)
         Rm = jnp.where(slot[None, :], Rm, 0.0)
         rdiag = jnp.abs(jnp.diag(Rm))
@@ -275,10 +275,49 @@ def _warm_start(st0, Ch, qh, d, nrm, guess, dep_tol, rounds: int = 4):
     _, act, _, k, Q, Rm, u, ok = lax.while_loop(cond, body, c0)
     ok = ok & (k > 0)
     slot = ar < k
-    w = -qh - Ch[jnp.where(slot, act, 0)].T @ u
+    w = -qh - ch_rows(jnp.where(slot, act, 0)).T @ u
     sel = lambda a, b: jnp.where(ok, a, b)
     return st0._replace(w=sel(w, st0.w), act=sel(act, st0.act), u=sel(u, st0.u), k=sel(k, st0.k),
                         Q=sel(Q, st0.Q), R=sel(Rm, st0.R), Ri=sel(_unit_inverse(Rm, slot), st0.Ri))
+
+
+def _diag_start(st0, qh, sd, lo, hi, m):
+    """The cold start for a trailing diagonal block (``n_diag = sd.size`` variables uncoupled in P,
+    ``sd = sqrt(p_22)``): every such variable whose unconstrained minimiser violates one of its
+    bounds starts with that bound active.
+
+    Uncoupled in P, the minimiser of that active set keeps the others at the unconstrained
+    minimiser and these at their bounds, and the bound's multiplier is the violation times p_jj
+    (>= 0): a dual-feasible start of Goldfarb & Idnani's method, with the factorisation known in
+    closed form (in w = L^T z the active normals are +-e_j / sd_j, so Q is a signed permutation and
+    R = diag(1 / sd_j)). For slacks of soft constraints (cost rho' eps, a vanishing curvature, so
+    an unconstrained minimiser eps_j = -rho_j / p_jj far below 0) this saves one active-set
+    iteration per slack; the minimiser is the same.
+    """
+    n, nd = qh.shape[0], sd.shape[0]
+    n1 = n - nd
+    ar = jnp.arange(n)
+    wu = -qh[n1:]  # the unconstrained minimiser (w coordinates) of the diagonal block
+    lo_d, hi_d = lo[n1:], hi[n1:]
+    up = wu > sd * hi_d  # upper bound violated (False for hi = +inf)
+    dn = wu < sd * lo_d  # lower bound violated (False for lo = -inf)
+    on = jnp.concatenate([jnp.zeros(n1, bool), up | dn])
+    sign = jnp.concatenate([jnp.ones(n1), jnp.where(up, 1.0, -1.0)])  # row normal sign e_j / sd_j
+    bound = jnp.concatenate([jnp.zeros(n1), jnp.where(up, hi_d, jnp.where(dn, lo_d, 0.0))])
+    sdf = jnp.concatenate([jnp.ones(n1), sd])
+    k = jnp.sum(on).astype(st0.k.dtype)
+    order = jnp.argsort(~on, stable=True)  # the activated coordinates first (slot order), then the rest
+    slot = ar < k
+    j = order
+    row = jnp.where(sign[j] > 0, m + j, m + n + j).astype(st0.act.dtype)  # rows of [A; I; -I]
+    act = jnp.where(slot, row, -1)
+    w = jnp.where(on, sdf * bound, -qh)
+    # stationarity w + qh + N u = 0 on coordinate j: u = -sign sd_j (w_j + qh_j)
+    u = jnp.where(slot, -sign[j] * sdf[j] * (w[j] + qh[j]), 0.0)
+    Q = jnp.zeros((n, n), qh.dtype).at[j, ar].set(jnp.where(slot, sign[j], 1.0))
+    Rm = jnp.diag(jnp.where(slot, 1.0 / sdf[j], 0.0))
+    Ri = jnp.diag(jnp.where(slot, sdf[j], 1.0))
+    return st0._replace(w=w, act=act, u=jnp.maximum(u, 0.0), k=k, Q=Q, R=Rm, Ri=Ri)
 
 
 def _unit_inverse(Rm, slot):
@@ -343,7 +382,7 @@ _kkt_factored = sequential_vmap(_kkt_factored_impl)
 
 
 def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: float = 1e-12,
-                  batch_mode: str = "auto", run=None, warm_active=None):
+                  batch_mode: str = "auto", run=None, warm_active=None, n_diag: int = 0):
     """Jit/vmap-friendly :func:`solve_qp` (no input checks); see the module docstring.
 
     ``A`` may have zero rows (box-only QP). ``maxiter`` defaults to ``3 (m + 2n) + 20``.
@@ -357,9 +396,16 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     starts from the equality-constrained minimiser of those rows (see :func:`_warm_start`)
     instead of the unconstrained one. The minimiser is the same (P is positive definite);
     only the number of iterations changes.
+    ``n_diag``: static; the last ``n_diag`` variables have a diagonal Hessian block uncoupled from
+    the others (``P = blockdiag(P_11, diag(p_22))``, e.g. slack variables). The factorisation then
+    works block by block (an ``(n - n_diag)``-sized Cholesky factor instead of an n-sized one);
+    the entries of P outside the two blocks are not read, so they must be zero.
     """
     n = P.shape[0]
     m = A.shape[0]
+    n_diag = int(n_diag)
+    if not 0 <= n_diag < n:
+        raise ValueError(f"`n_diag` must be in [0, {n}) (the trailing diagonal block of P), got {n_diag}")
     M = m + 2 * n
     dtype = P.dtype
     maxiter = 3 * M + 20 if maxiter is None else int(maxiter)
@@ -377,15 +423,36 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
         amax = jnp.max(jnp.abs(As), axis=1, initial=0.0)
         ascale = jnp.where(amax > 0, amax, 1.0)
         d = jnp.concatenate([bs / ascale, his, -los])
-        L = jnp.linalg.cholesky(Ps)
         # [M, n] rows L^-1 c_i, as C L^-T: one n x n triangular solve and a matmul (a triangular
         # solve with M right-hand sides costs ~10x more on CPU); the bound rows' L^-1 (+-e_j) are
         # +-columns of L^-1, so only A needs the matmul; only the active set leaves the search
-        Linv = solve_triangular(L, jnp.eye(n, dtype=dtype), lower=True)
-        Cha = (As / ascale[:, None]) @ Linv.T
-        Ch = jnp.concatenate([Cha, Linv.T, -Linv.T])
+        Asc = As / ascale[:, None]
+        if n_diag:
+            # P = blockdiag(P_11, diag(p_22)): L and L^-1 block by block, and A L^-T as
+            # [A_1 L_11^-T, A_2 / sqrt(p_22)] (the trailing variables' columns only scaled)
+            n1 = n - n_diag
+            L1 = jnp.linalg.cholesky(Ps[:n1, :n1])
+            sd = jnp.sqrt(jnp.diagonal(Ps)[n1:])
+            L1inv = solve_triangular(L1, jnp.eye(n1, dtype=dtype), lower=True)
+            blockdiag = lambda a, v: jnp.zeros((n, n), dtype).at[:n1, :n1].set(a).at[n1:, n1:].set(jnp.diag(v))
+            L, Linv = blockdiag(L1, sd), blockdiag(L1inv, 1.0 / sd)
+            Cha = jnp.concatenate([Asc[:, :n1] @ L1inv.T, Asc[:, n1:] / sd], axis=1)
+        else:
+            L = jnp.linalg.cholesky(Ps)
+            Linv = solve_triangular(L, jnp.eye(n, dtype=dtype), lower=True)
+            Cha = Asc @ Linv.T
+        LinvT = Linv.T
         qh = Linv @ qs
-        nrm = jnp.linalg.norm(Ch, axis=1)
+        nrm_b = jnp.linalg.norm(LinvT, axis=1)  # the bound rows +-e_j: norms of the rows of L^-T
+        nrm = jnp.concatenate([jnp.linalg.norm(Cha, axis=1), nrm_b, nrm_b])
+
+        def ch_rows(idx):
+            """Rows ``idx`` of Ch = [Cha; L^-T; -L^-T] (the normals in w coordinates), not formed."""
+            i_b = jnp.clip(idx - m, 0, 2 * n - 1)
+            j = jnp.where(i_b < n, i_b, i_b - n)
+            sign = jnp.where(i_b < n, 1.0, -1.0)
+            rows_a = Cha[jnp.clip(idx, 0, max(m - 1, 0))] if m else jnp.zeros_like(LinvT[j])
+            return jnp.where((idx < m)[..., None], rows_a, sign[..., None] * LinvT[j])
         nrm_safe = jnp.where(nrm > 0, nrm, 1.0)
         dabs = jnp.where(jnp.isfinite(d), jnp.abs(d), jnp.inf)
         eps = jnp.finfo(dtype).eps
@@ -399,7 +466,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             slot = ar < st.k
             is_act = jnp.zeros(M, bool).at[jnp.where(slot, st.act, M)].set(True, mode="drop")
             # 1. choose the row to add (or continue with the one in progress)
-            zw = Linv.T @ st.w  # the bound rows' values (z itself): no product with their rows of Ch
+            zw = LinvT @ st.w  # the bound rows' values (z itself): no product with their rows of Ch
             s = jnp.concatenate([Cha @ st.w, zw, -zw]) - d
             thr = tol * (nrm * (1.0 + jnp.linalg.norm(st.w)) + dabs)
             viol = (s > thr) & ~is_act
@@ -410,7 +477,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             p = jnp.where(need_new, p_new, st.p)
             up = jnp.where(need_new, 0.0, st.up)
             # 2. directions from the QR factorisation of the active normals
-            cp = Ch[p]
+            cp = ch_rows(p)
             Q, Rm = st.Q, st.R
             dv = Q.T @ cp
             d2 = jnp.where(slot, 0.0, dv)
@@ -457,10 +524,11 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
                 v = d2 - alpha * (ar == kk)
                 vv = v @ v
                 vv = jnp.where(vv > 0, vv, 1.0)
-                Q_add = Q - (2.0 / vv) * jnp.outer(Q @ v, v)
-                r = jnp.where(ar < kk, dv, 0.0)
+                # Q v = Q d2 - alpha Q e_k = -dw - alpha Q[:, k]; R^-1 r = -dr (an add has k < n, so
+                # r = dv on the slots, and R^-1 is the identity off them): no new matrix-vector product
+                Q_add = Q - (2.0 / vv) * jnp.outer(-dw - alpha * Q[:, kk], v)
                 a_safe = jnp.where(alpha != 0, alpha, 1.0)
-                Ri_add = Ri.at[:, kk].set(((ar == kk) - Ri @ r) / a_safe)
+                Ri_add = Ri.at[:, kk].set(((ar == kk) + dr) / a_safe)
                 return Q_add, Rm.at[:, kk].set(jnp.where(ar < kk, dv, jnp.where(ar == kk, alpha, 0.0))), Ri_add
 
             def redo(QR):
@@ -483,12 +551,15 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
                      jnp.asarray(0.0, dtype), jnp.eye(n, dtype=dtype), jnp.zeros((n, n), dtype), jnp.eye(n, dtype=dtype),
                      jnp.asarray(0, i32),
                      jnp.asarray(False), jnp.asarray(False))
-        if warm_active is not None:
-            st0 = _warm_start(st0, Ch, qh, d, nrm, warm_ & jnp.isfinite(d) & run_, dep_tol)
+        if n_diag:
+            st0 = _diag_start(st0, qh, sd, los, his, m)
+        if warm_active is not None:  # a failed guess falls back to st0
+            st0 = _warm_start(st0, ch_rows, qh, d, nrm, warm_ & jnp.isfinite(d) & run_, dep_tol)
         st = lax.while_loop(cond, body, st0)
         z_last = jnp.clip(solve_triangular(L.T, st.w, lower=False), los, his)
         z_last = jnp.where(jnp.isfinite(z_last), z_last, jnp.clip(jnp.zeros(n, dtype), los, his))
-        return _Search(st.act, st.k, st.it, st.done, st.infeasible, z_last, jnp.all(jnp.isfinite(L)), L, st.Q, st.R)
+        chol_ok = jnp.all(jnp.isfinite(L)) & (jnp.all(sd > 0) if n_diag else True)
+        return _Search(st.act, st.k, st.it, st.done, st.infeasible, z_last, chol_ok, L, st.Q, st.R)
 
     def search_or_skip(Ps, qs, As, bs, los, his, run_, warm_):
         # a lane that is not run skips the whole search (factorisations included): with lanes in
@@ -530,7 +601,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
     return IneqQPSolution(z, y, y_lo, y_hi, actM[:m], act_lo, act_hi, st.it, converged, st.infeasible, kkt, status)
 
 
-_solve_qp_jit = jax.jit(solve_qp_core, static_argnames=("maxiter", "tol", "batch_mode"))
+_solve_qp_jit = jax.jit(solve_qp_core, static_argnames=("maxiter", "tol", "batch_mode", "n_diag"))
 
 
 def validate_qp(P, q, A, b, lo, hi):

@@ -164,7 +164,9 @@ def _constrained_qp(prep, lo, hi, d, maxiter, run=None):
     nv = P0.shape[0]
     P = P0.at[n:n + k, n:n + k].set(jnp.diag(1.0 / d))  # the only lambda-dependent block
     # bounded active-set work per QP (a cycling lane would otherwise hold a whole vmapped batch)
-    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=4 * nv + 40 if maxiter is None else maxiter, run=run)
+    # P = blockdiag(P_zz, diag(1/d), mu_eps I): the QP factorises the z block only
+    sol = solve_qp_core(P, q, A, b, qlo, qhi, maxiter=4 * nv + 40 if maxiter is None else maxiter, run=run,
+                        n_diag=nv - n)
     mu = sol.y[:k] - sol.y[k:2 * k]
     z = sol.z[:n]
     free = ~(sol.active_lo[:n] | sol.active_hi[:n])
