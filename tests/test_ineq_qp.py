@@ -356,37 +356,38 @@ def test_diagonal_block_vs_enumeration(kind):
         ref = enumerate_qp(*inst)
         plain = _exact(*j(*inst))
         guess = np.asarray(active_rows(plain)) if ref is not None else rng.random(M_SMALL + 2 * N_SMALL) < 0.5
-        sols = [_exact_diag(*j(*inst))]
-        if i % 3 != 2:  # warm starts with slacks: see test_warm_start_tiny_curvature_false_infeasible
-            sols.append(_exact_diag_warm(*j(*inst), jnp.asarray(guess)))
-        for sol in sols:
+        for sol in (_exact_diag(*j(*inst)), _exact_diag_warm(*j(*inst), jnp.asarray(guess))):
             if ref is None:
                 assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
                 assert np.isfinite(np.asarray(sol.z)).all()
                 continue
             check_solution(sol, *inst)
             np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
-            if i % 3 != 2:  # (with 1e-9 curvature the n = 0 factorisation is less accurate than the block one)
-                np.testing.assert_allclose(np.asarray(sol.z), np.asarray(plain.z), atol=1e-9, rtol=0)
+            np.testing.assert_allclose(np.asarray(sol.z), np.asarray(plain.z), atol=1e-9, rtol=0)
             checked += 1
     assert checked >= 8
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: warm starts (with or without n_diag) on QPs with "
-                   "1e-9 slack curvature can report INFEASIBLE for a feasible QP")
-def test_warm_start_tiny_curvature_false_infeasible():
-    """Two instances of test_diagonal_block_vs_enumeration (slack-like 1e-9 curvature) where the warm
-    start from the cold solution's active set wrongly reports infeasibility; the brute force and the
-    cold solve find the minimiser."""
-    fails = 0
-    for kind, seed_i in (("pinned", 5), ("weak", 2)):
+def test_tiny_curvature_rounding_not_infeasible():
+    """Instances of test_diagonal_block_vs_enumeration with a 1e-9 (slack-like) curvature on which the
+    solver used to report a feasible QP INFEASIBLE: the start (cold: eps ~ -1e9; warm: the guessed
+    rows' minimiser) leaves a row whose normal is the negative of an active one violated by rounding
+    (~1e-7 against a 1e-7 threshold), and the dual step then found no blocking row. Such rows are now
+    set aside; the brute force confirms each minimiser."""
+    for kind, seed_i, warm in (("weak", 5, False), ("pinned", 5, True), ("weak", 2, True)):
         rng = np.random.default_rng(700 + KINDS.index(kind))
         for i in range(seed_i + 1):
             inst = diag_block(random_qp(rng, kind=kind), rng, slack=i % 3 == 2)
-        assert enumerate_qp(*inst) is not None
-        guess = np.asarray(active_rows(_exact_diag(*j(*inst))))
-        fails += int(_exact_diag_warm(*j(*inst), jnp.asarray(guess)).status) == RESULTS.INFEASIBLE
-    assert fails == 0
+        ref = enumerate_qp(*inst)
+        assert ref is not None
+        if warm:
+            guess = np.asarray(active_rows(_exact_diag(*j(*inst))))
+            sols = [_exact_warm(*j(*inst), jnp.asarray(guess)), _exact_diag_warm(*j(*inst), jnp.asarray(guess))]
+        else:
+            sols = [_exact(*j(*inst))]
+        for sol in sols:
+            check_solution(sol, *inst)
+            np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
 
 
 def test_diagonal_block_soft_rows_start():
@@ -408,13 +409,14 @@ def test_diagonal_block_soft_rows_start():
     los, his = np.concatenate([lo, np.zeros(ns)]), np.concatenate([hi, np.full(ns, np.inf)])
     inst = (Ps, qs, As, bs, los, his)
     plain = solve_qp(*inst)
-    fast = jax.jit(lambda *a: solve_qp_core(*a, n_diag=ns))(*j(*inst))
+    solve_nd = jax.jit(lambda *a: solve_qp_core(*a, n_diag=ns))
+    fast = solve_nd(*j(*inst))
     check_solution(plain, *inst)
     check_solution(fast, *inst)
     np.testing.assert_allclose(np.asarray(fast.z), np.asarray(plain.z), atol=1e-9)
     np.testing.assert_allclose(np.asarray(fast.z)[:n], _slsqp(*inst)[:n], atol=1e-5)
     assert int(fast.iterations) < int(plain.iterations)
-    jq = [jax.jacfwd(lambda qq: solve_qp_core(*j(Ps), qq, *j(As, bs, los, his), n_diag=nd).z)(jnp.asarray(qs))
+    jq = [jax.jit(jax.jacfwd(lambda qq: solve_qp_core(*j(Ps), qq, *j(As, bs, los, his), n_diag=nd).z))(jnp.asarray(qs))
           for nd in (0, ns)]
     np.testing.assert_allclose(np.asarray(jq[1]), np.asarray(jq[0]), atol=1e-9)
     for bad in (-1, n + ns):
@@ -423,7 +425,7 @@ def test_diagonal_block_soft_rows_start():
     # a zero curvature in the diagonal block is not positive definite: reported, never NaN
     Pz = Ps.copy()
     Pz[-1, -1] = 0.0
-    sz = jax.jit(lambda *a: solve_qp_core(*a, n_diag=ns))(*j(Pz, qs, As, bs, los, his))
+    sz = solve_nd(*j(Pz, qs, As, bs, los, his))
     assert int(sz.status) == RESULTS.NONFINITE and np.isfinite(np.asarray(sz.z)).all()
 
 

@@ -162,6 +162,7 @@ class _State(NamedTuple):
     it: jax.Array
     done: jax.Array
     infeasible: jax.Array
+    aside: jax.Array  # [M] bool, rows set aside: violated by rounding only, dependent on the active ones
 
 
 def _gather_rows(A, b, lo, hi, idx):
@@ -469,7 +470,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             zw = LinvT @ st.w  # the bound rows' values (z itself): no product with their rows of Ch
             s = jnp.concatenate([Cha @ st.w, zw, -zw]) - d
             thr = tol * (nrm * (1.0 + jnp.linalg.norm(st.w)) + dabs)
-            viol = (s > thr) & ~is_act
+            viol = (s > thr) & ~is_act & ~st.aside
             score = jnp.where(viol, s / nrm_safe, -jnp.inf)
             p_new = jnp.argmax(score).astype(st.p.dtype)
             need_new = st.p < 0
@@ -492,10 +493,17 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             ratios = jnp.where(block, st.u / jnp.where(block, -dr, 1.0), jnp.inf)
             l = jnp.argmin(ratios).astype(st.p.dtype)
             t1 = ratios[l]
-            infeasible = (~finished) & dependent & ~jnp.isfinite(t1)
+            unblocked = (~finished) & dependent & ~jnp.isfinite(t1)
+            # a fresh row whose normal lies in the active span (so the active rows fix its value), violated
+            # only at rounding level (the iterate inherits rounding ~ eps x the size of earlier violations,
+            # large after a start far outside, e.g. slacks with a vanishing curvature): set aside. Neither
+            # a proof of infeasibility nor worth the (huge, ill-conditioned) dual step of a drop
+            rounding = s[p] <= 1e-8 * (nrm[p] * (1.0 + jnp.linalg.norm(st.w)) + dabs[p])
+            set_aside = (~finished) & dependent & rounding & (up <= 0.0)
+            infeasible = unblocked & ~set_aside
             full = t2 <= t1
             t = jnp.minimum(t1, t2)
-            t = jnp.where(finished | infeasible, 0.0, t)
+            t = jnp.where(finished | unblocked | set_aside, 0.0, t)
             # 4. take the step, then add p or drop l
             w = st.w + jnp.where(dependent, 0.0, t) * dw
             u = jnp.maximum(st.u + t * dr, 0.0) * slot
@@ -508,7 +516,7 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             src = jnp.where(ar >= l, ar + 1, ar)
             act_drop = jnp.where(src < n, st.act[jnp.minimum(src, n - 1)], -1)
             u_drop = jnp.where(src < n, u[jnp.minimum(src, n - 1)], 0.0)
-            moving = ~(finished | infeasible)
+            moving = ~(finished | unblocked | set_aside)
             add = moving & full
             drop = moving & ~full
             act = jnp.where(add, act_add, jnp.where(drop, act_drop, st.act))
@@ -543,14 +551,15 @@ def solve_qp_core(P, q, A, b, lo, hi, *, maxiter: Optional[int] = None, tol: flo
             Q, Rm, Ri = lax.switch(branch, (lambda QR: QR, grow, redo), (Q, Rm, st.Ri))
             p_next = jnp.where(add | ~moving, -1, p)
             up_next = jnp.where(add | ~moving, 0.0, up)
-            return _State(w, act, u, k, p_next, up_next, Q, Rm, Ri, st.it + moving.astype(st.it.dtype), finished | infeasible,
-                          infeasible)
+            aside = st.aside.at[jnp.where(set_aside, p, M)].set(True, mode="drop")
+            return _State(w, act, u, k, p_next, up_next, Q, Rm, Ri, st.it + (moving | set_aside).astype(st.it.dtype),
+                          finished | infeasible, infeasible, aside)
 
         i32 = jnp.int32
         st0 = _State(-qh, -jnp.ones(n, i32), jnp.zeros(n, dtype), jnp.asarray(0, i32), jnp.asarray(-1, i32),
                      jnp.asarray(0.0, dtype), jnp.eye(n, dtype=dtype), jnp.zeros((n, n), dtype), jnp.eye(n, dtype=dtype),
                      jnp.asarray(0, i32),
-                     jnp.asarray(False), jnp.asarray(False))
+                     jnp.asarray(False), jnp.asarray(False), jnp.zeros(M, bool))
         if n_diag:
             st0 = _diag_start(st0, qh, sd, los, his, m)
         if warm_active is not None:  # a failed guess falls back to st0
