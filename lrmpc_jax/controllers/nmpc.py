@@ -289,7 +289,7 @@ class NMPC(Controller):
             qlo = jnp.concatenate([lo_b - z, jnp.zeros(ns)])
             qhi = jnp.concatenate([hi_b - z, jnp.full(ns, jnp.inf)])
             if self.qp == "exact":  # warm start: the previous QP's active rows
-                qp = solve_qp_core(P, q, A_qp, b_qp, qlo, qhi, warm_active=act)
+                qp = solve_qp_core(P, q, A_qp, b_qp, qlo, qhi, warm_active=act, n_diag=ns)  # P = blockdiag(H, mu I)
             else:
                 qp = _QP_SOLVERS[self.qp](P, q, A_qp, b_qp, qlo, qhi)
 
@@ -302,7 +302,8 @@ class NMPC(Controller):
                 Ae = jnp.concatenate([A_qp, jnp.concatenate([-jnp.eye(nh), jnp.zeros((ns, nh))])], axis=1)
                 qe_lo = jnp.concatenate([qlo, jnp.zeros(nh)])
                 qe_hi = jnp.concatenate([qhi, jnp.full(nh, jnp.inf)])
-                e = _QP_SOLVERS[self.qp](Pe, qe, Ae, b_qp, qe_lo, qe_hi)
+                e = (solve_qp_core(Pe, qe, Ae, b_qp, qe_lo, qe_hi, n_diag=ns + nh) if self.qp == "exact"
+                     else _QP_SOLVERS[self.qp](Pe, qe, Ae, b_qp, qe_lo, qe_hi))
                 return e.z[:n + ns], e.converged, e.iterations, jnp.maximum(nu_e, 2.0 * jnp.max(e.y[:nh], initial=0.0))
 
             def regular():

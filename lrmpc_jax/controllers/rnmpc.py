@@ -210,10 +210,11 @@ class RNMPC(Controller):
         if self.qp not in _QP_SOLVERS:
             raise ValueError(f"`qp` must be one of {tuple(_QP_SOLVERS)}, got {self.qp!r}")
 
-    def _qp(self, P, q, A, b, lo, hi, warm_active):
-        """The constrained step's QP; the exact solver starts from the previous QP's active rows."""
+    def _qp(self, P, q, A, b, lo, hi, warm_active, n_diag=0):
+        """The constrained step's QP; the exact solver starts from the previous QP's active rows
+        (``n_diag``: the trailing diagonal block of P, the epigraph variable and the slacks)."""
         if self.qp == "exact":
-            return solve_qp_core(P, q, A, b, lo, hi, warm_active=warm_active)
+            return solve_qp_core(P, q, A, b, lo, hi, warm_active=warm_active, n_diag=n_diag)
         return _QP_SOLVERS[self.qp](P, q, A, b, lo, hi)
 
     @property
@@ -425,7 +426,7 @@ class RNMPC(Controller):
             b_qp = jnp.concatenate([sc_b, h_b, s_b])
             qlo = jnp.concatenate([lo_b - z, jnp.array([-jnp.inf]), jnp.zeros(ne)])
             qhi = jnp.concatenate([hi_b - z, jnp.array([jnp.inf]), jnp.full(ne, jnp.inf)])
-            qp = self._qp(P, q, A_qp, b_qp, qlo, qhi, act)
+            qp = self._qp(P, q, A_qp, b_qp, qlo, qhi, act, n_diag=1 + ne)  # P = blockdiag(H, mu I)
             d, t, eps = qp.z[:n], qp.z[n], qp.z[n + 1:]
             y_sc, y_h = qp.y[:n_s], qp.y[n_s:n_s + n_s * nh]
             nu_new = jnp.maximum(nu, 2.0 * jnp.max(y_h, initial=0.0))
