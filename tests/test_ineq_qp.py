@@ -129,6 +129,17 @@ def check_solution(sol, P, q, A, b, lo, hi, tol=1e-9):
     assert float(sol.kkt_error) <= tol
 
 
+def check_against(sol, inst, ref, atol=1e-8):
+    """``sol`` against the brute force ``ref`` (None: infeasible, then reported as such with a finite z)."""
+    if ref is None:
+        assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
+        assert np.isfinite(np.asarray(sol.z)).all()
+        return False
+    check_solution(sol, *inst)
+    np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=atol, rtol=0)
+    return True
+
+
 _exact = jax.jit(solve_qp_core)
 
 
@@ -143,13 +154,9 @@ def test_exact_vs_enumeration(kind):
         inst = random_qp(rng, kind=kind)
         ref = enumerate_qp(*inst)
         sol = _exact(*j(*inst))
-        if ref is None:
-            assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
-            assert np.isfinite(np.asarray(sol.z)).all()
+        if not check_against(sol, inst, ref):
             continue
         n_feasible += 1
-        check_solution(sol, *inst)
-        np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
         obj = objective(inst[0], inst[1], np.asarray(sol.z))
         assert abs(obj - ref[1]) <= 1e-10 * (1 + abs(ref[1]))
     assert n_feasible >= 5  # >= 30 feasible instances over the 6 kinds (40 with these seeds)
@@ -267,14 +274,7 @@ def test_warm_start_vs_enumeration(kind):
         near = _exact(*j(P, q + 0.3 * rng.normal(size=q.shape), A, b, lo, hi))  # a neighbouring QP
         guesses = [mask, ~mask, rng.random(mask.size) < 0.5, np.ones_like(mask), np.asarray(active_rows(near))]
         for g in guesses:
-            sol = _exact_warm(*j(*inst), jnp.asarray(g))
-            if ref is None:
-                assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
-                assert np.isfinite(np.asarray(sol.z)).all()
-                continue
-            check_solution(sol, *inst)
-            np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
-            checked += 1
+            checked += check_against(_exact_warm(*j(*inst), jnp.asarray(g)), inst, ref)
         if ref is not None:
             assert int(_exact_warm(*j(*inst), jnp.asarray(mask)).iterations) <= 1
     assert checked >= 15  # >= 3 feasible instances x 5 guesses per kind
@@ -357,14 +357,9 @@ def test_diagonal_block_vs_enumeration(kind):
         plain = _exact(*j(*inst))
         guess = np.asarray(active_rows(plain)) if ref is not None else rng.random(M_SMALL + 2 * N_SMALL) < 0.5
         for sol in (_exact_diag(*j(*inst)), _exact_diag_warm(*j(*inst), jnp.asarray(guess))):
-            if ref is None:
-                assert bool(sol.infeasible) and int(sol.status) == RESULTS.INFEASIBLE
-                assert np.isfinite(np.asarray(sol.z)).all()
-                continue
-            check_solution(sol, *inst)
-            np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
-            np.testing.assert_allclose(np.asarray(sol.z), np.asarray(plain.z), atol=1e-9, rtol=0)
-            checked += 1
+            if check_against(sol, inst, ref):
+                np.testing.assert_allclose(np.asarray(sol.z), np.asarray(plain.z), atol=1e-9, rtol=0)
+                checked += 1
     assert checked >= 8
 
 
@@ -386,8 +381,7 @@ def test_tiny_curvature_rounding_not_infeasible():
         else:
             sols = [_exact(*j(*inst))]
         for sol in sols:
-            check_solution(sol, *inst)
-            np.testing.assert_allclose(np.asarray(sol.z), ref[0], atol=1e-8, rtol=0)
+            assert check_against(sol, inst, ref)
 
 
 def test_diagonal_block_soft_rows_start():
@@ -419,9 +413,18 @@ def test_diagonal_block_soft_rows_start():
     jq = [jax.jit(jax.jacfwd(lambda qq: solve_qp_core(*j(Ps), qq, *j(As, bs, los, his), n_diag=nd).z))(jnp.asarray(qs))
           for nd in (0, ns)]
     np.testing.assert_allclose(np.asarray(jq[1]), np.asarray(jq[0]), atol=1e-9)
+    pub = solve_qp(*inst, n_diag=ns)
+    np.testing.assert_allclose(np.asarray(pub.z), np.asarray(fast.z), atol=1e-12)
+    assert int(pub.iterations) == int(fast.iterations)
     for bad in (-1, n + ns):
         with pytest.raises(ValueError, match="n_diag"):
             solve_qp_core(*j(*inst), n_diag=bad)
+        with pytest.raises(ValueError, match="n_diag"):
+            solve_qp(*inst, n_diag=bad)
+    Pc = Ps.copy()
+    Pc[-1, -1], Pc[0, -1], Pc[-1, 0] = 1.0, 1e-3, 1e-3  # couples a slack to an input (P still definite)
+    with pytest.raises(ValueError, match="n_diag"):
+        solve_qp(Pc, qs, As, bs, los, his, n_diag=ns)
     # a zero curvature in the diagonal block is not positive definite: reported, never NaN
     Pz = Ps.copy()
     Pz[-1, -1] = 0.0

@@ -658,7 +658,7 @@ def _as_f64(P, q, A, b, lo, hi):
 
 
 def solve_qp(P, q, A=None, b=None, lo=None, hi=None, *, maxiter: Optional[int] = None,
-             tol: float = 1e-12) -> IneqQPSolution:
+             tol: float = 1e-12, n_diag: int = 0) -> IneqQPSolution:
     """Solve ``min 1/2 z'Pz + q'z  s.t.  lo <= z <= hi, A z <= b`` exactly (dual active set).
 
     Args:
@@ -668,6 +668,9 @@ def solve_qp(P, q, A=None, b=None, lo=None, hi=None, *, maxiter: Optional[int] =
         lo, hi: [n] bounds (``lo <= hi``; ``-inf``/``+inf`` allowed; ``None``: unbounded).
         maxiter: active-set iteration limit (default ``3 (m + 2n) + 20``).
         tol: relative tolerance on the constraint violation.
+        n_diag: the last ``n_diag`` variables have a diagonal Hessian block uncoupled from the
+            others (e.g. slacks of soft constraints): factorised block by block, and started at
+            the bounds their unconstrained minimiser violates (see :func:`solve_qp_core`).
 
     Returns:
         :class:`IneqQPSolution`. Inputs are validated when concrete (``ValueError``
@@ -680,6 +683,15 @@ def solve_qp(P, q, A=None, b=None, lo=None, hi=None, *, maxiter: Optional[int] =
         >>> sol.z.tolist(), sol.y.tolist(), int(sol.status)
         ([0.5, 0.5], [1.5], 0)
     """
+    n = np.shape(P)[0]
+    if not (isinstance(n_diag, (int, np.integer)) and 0 <= n_diag < n):
+        raise ValueError(f"`n_diag` must be an integer in [0, {n}), got {n_diag!r}")
     if _checks.is_concrete(P, q, A, b, lo, hi):
         P, q, A, b, lo, hi = validate_qp(P, q, A, b, lo, hi)
-    return _solve_qp_jit(*_as_f64(P, q, A, b, lo, hi), maxiter=maxiter, tol=tol)
+        if n_diag:
+            n1 = n - int(n_diag)
+            off = np.abs(P[:n1, n1:]).max() + np.abs(P[n1:, n1:] - np.diag(np.diag(P)[n1:])).max()
+            if off > 0:
+                raise ValueError(f"`n_diag` = {n_diag}: P's last {n_diag} rows and columns must be zero outside "
+                                 "its diagonal (a diagonal block uncoupled from the other variables)")
+    return _solve_qp_jit(*_as_f64(P, q, A, b, lo, hi), maxiter=maxiter, tol=tol, n_diag=int(n_diag))
