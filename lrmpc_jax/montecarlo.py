@@ -18,6 +18,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _checks
+from .compile_options import FAST_COMPILE
 from .faults import check_faults
 from .simulate import _as_sequence, check_estimator, check_integral_gain, check_plant, simulate_core, split_light
 
@@ -105,7 +106,10 @@ def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fa
     return jax.vmap(one)(thetas, keys)
 
 
-_run_batch_jit = jax.jit(_run_batch, static_argnames=("steps", "light", "fallback", "plant", "plant_max_steps"))
+_BATCH_STATIC = ("steps", "light", "fallback", "plant", "plant_max_steps")
+_run_batch_jit = jax.jit(_run_batch, static_argnames=_BATCH_STATIC)
+#: the same program compiled with the fast-compiling emitters (``monte_carlo(fast_compile=True)``)
+_run_batch_jit_fast = jax.jit(_run_batch, static_argnames=_BATCH_STATIC, compiler_options=FAST_COMPILE)
 
 
 _REF_CACHE: dict = {}
@@ -152,7 +156,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
                 integral_gain=0.0, estimator=None, plant: str = "rk4", plant_rtol=1e-8, plant_atol=1e-10,
                 plant_max_steps: int = 2000, measurement_faults=None, actuator_faults=None,
                 gather: str = "all", out=None, resume: bool = False,
-                progress=None):
+                progress=None, fast_compile: bool = False):
     """Run ``n_runs`` closed loops in one jitted, vmapped call.
 
     Args:
@@ -185,6 +189,10 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         resume: with ``out``, skip the chunks already in ``out`` (the manifest must match:
             same controller, key, draws and settings; else ValueError naming the field).
         progress: progress bar over the chunks of a study (default: on with ``out``).
+        fast_compile: compile the batch with XLA's faster-compiling CPU emitters
+            (:mod:`lrmpc_jax.compile_options`): about half the compile time, about 25 %
+            more run time per run on a 2-core CPU, results the same to rounding. Worth it
+            for small studies (tens of runs), where compiling dominates.
 
     Several processes (``jax.distributed``, see :mod:`lrmpc_jax.distributed`): call it on
     every process with the same arguments; the runs are sharded over the devices of all
@@ -203,7 +211,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         ((2, 4, 3), (2,))
     """
     mine = dict(plant=plant, plant_rtol=plant_rtol, plant_atol=plant_atol, plant_max_steps=plant_max_steps,
-                measurement_faults=measurement_faults, actuator_faults=actuator_faults)
+                measurement_faults=measurement_faults, actuator_faults=actuator_faults, fast_compile=fast_compile)
     if isinstance(ctrl, Mapping):
         return {k: monte_carlo(c, key, n_runs, spread, thetas, x0=x0, u_ref=u_ref, y_ref=y_ref, steps=steps,
                                light=light, noise_std=noise_std, fallback=fallback, chunk_size=chunk_size,
@@ -272,6 +280,8 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
             raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
         chunk = int(chunk_size)
+    if not isinstance(fast_compile, (bool, np.bool_)):
+        raise ValueError(f"`fast_compile` must be True or False, got {fast_compile!r}")
     if gather not in ("all", "summary"):
         raise ValueError(f"`gather` must be 'all' or 'summary', got {gather!r}")
     from . import distributed
@@ -300,8 +310,9 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             sh = NamedSharding(mesh, PartitionSpec("runs"))
             th = jax.device_put(th, sh)
             ks = jax.device_put(ks, sh)
-        res = _run_batch_jit(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain,
-                             estimator, **plant_kw)
+        run = _run_batch_jit_fast if fast_compile else _run_batch_jit
+        res = run(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain, estimator,
+                  **plant_kw)
         return (res._replace(**drop) if drop else res), m
 
     if out is not None:

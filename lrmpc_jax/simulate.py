@@ -55,6 +55,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks
+from .compile_options import FAST_COMPILE
 from .faults import FaultFlags, check_faults
 from .integrate import adaptive_sample, step_sample
 
@@ -284,7 +285,8 @@ def check_integral_gain(integral_gain):
             raise ValueError(f"`integral_gain` must be a finite number >= 0, got {integral_gain!r}")
 
 
-@partial(jax.jit, static_argnames=("steps", "light", "fallback", "plant", "plant_max_steps"))
+@partial(jax.jit, static_argnames=("steps", "light", "fallback", "plant", "plant_max_steps"),
+         compiler_options=FAST_COMPILE)  # one closed loop: compile fast (see lrmpc_jax.compile_options)
 def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, estimator, light_traced, *,
                   steps, light, fallback, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000,
                   faults=(None, None)):

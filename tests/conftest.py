@@ -1,5 +1,15 @@
 import os
 
+# The suite is mostly XLA compiling (thousands of small programs): every program compiles
+# with XLA's faster-compiling CPU emitters (lrmpc_jax.compile_options; about half the compile
+# time, the same results to rounding). Subprocesses (command-line runs, benchmark smoke runs,
+# notebook kernels) inherit it through XLA_FLAGS. LRMPC_FAST_COMPILE=0 runs with XLA's defaults
+# (tests/test_compile_options.py compares the two in fresh processes either way).
+if os.environ.get("LRMPC_FAST_COMPILE", "1").strip().lower() not in ("0", "false", "no", "off"):
+    from lrmpc_jax.compile_options import use_fast_compile
+
+    use_fast_compile()
+
 import jax
 
 jax.config.update("jax_enable_x64", True)

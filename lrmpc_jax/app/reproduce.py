@@ -128,7 +128,8 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     for name, c in ctrls.items():
         t0 = time.perf_counter()
         r = lj.monte_carlo(c, jax.random.fold_in(key, 33), n_runs=runs, spread=0.3, steps=steps,
-                           u_ref=ref.u_ref, y_ref=ref.y_ref, noise_std=0.1)
+                           u_ref=ref.u_ref, y_ref=ref.y_ref, noise_std=0.1,
+                           fast_compile=quick)  # 10 runs: compiling dominates (lrmpc_jax.compile_options)
         jax.block_until_ready(r)
         mc[name] = (jax.device_get(r), time.perf_counter() - t0)
         bar.update()

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import abc
 import math
+from functools import partial
 from typing import ClassVar
 
 import jax
@@ -57,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _checks
+from ..compile_options import FAST_COMPILE
 from ..sensitivity import check_mpc_inputs
 
 __all__ = ["COMMON_FIELDS", "shift", "warm_u", "warm_from_reference", "check_options", "Controller", "fallback"]
@@ -180,7 +182,7 @@ def _f64(a):
     return np.asarray(a, np.float64)
 
 
-@jax.jit
+@partial(jax.jit, compiler_options=FAST_COMPILE)  # see lrmpc_jax.compile_options
 def _jit_solve(ctrl, x, u_ref, y_ref, w, warm, u_prev):
     return ctrl.solve_core(x, u_ref, y_ref, w, warm, u_prev)
 

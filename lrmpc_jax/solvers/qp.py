@@ -64,6 +64,14 @@ class QPSolution(NamedTuple):
     status: jax.Array
 
 
+#: KKT systems up to this size are eliminated by a Python-unrolled sequence of rank-1 updates
+#: (fastest at run time); larger ones by a ``lax.fori_loop`` over the pivots: the same arithmetic
+#: in the same order (bit-identical results), but one loop body in the compiled program instead
+#: of n copies (the LRMPC's augmented systems, n = 2 Np on the paper's problem, compile in about
+#: half the time this way; ``benchmarks/bench_compile.py`` measures it).
+UNROLL_MAX = 6
+
+
 def _solve_quasidefinite(K, r):
     """Solve K x = r for a quasi-definite K = [[P, R^T], [R, -D]] (P PD, D >= 0).
 
@@ -71,18 +79,27 @@ def _solve_quasidefinite(K, r):
     quasi-definite matrices every leading principal minor is non-zero, so this
     is the LDL^T factorisation (Vanderbei 1995; Gill, Saunders & Shinnerl 1996),
     and the pivots are positive on the P block and negative on the D block.
-    Written as a static sequence of rank-1 updates it vectorises under ``vmap``
-    (where batched LAPACK LU does not).
+    Written as a sequence of rank-1 updates it vectorises under ``vmap``
+    (where batched LAPACK LU does not). A pivot below the smallest normal number
+    is replaced by it (no division by zero; the status checks downstream see the
+    resulting large entries).
     """
     n = K.shape[0]
     aug = jnp.concatenate([K, r[:, None]], axis=1)
     tiny = jnp.finfo(K.dtype).tiny
-    for k in range(n):
+
+    def eliminate(k, aug):
         piv = aug[k, k]
-        piv = jnp.where(jnp.abs(piv) < tiny, jnp.where(k < n, tiny, -tiny), piv)
+        piv = jnp.where(jnp.abs(piv) < tiny, tiny, piv)
         row = aug[k] / piv
-        aug = aug - aug[:, k:k + 1] * row[None, :]
-        aug = aug.at[k].set(row)
+        aug = aug - lax.dynamic_slice_in_dim(aug, k, 1, axis=1) * row[None, :]
+        return aug.at[k].set(row)
+
+    if n <= UNROLL_MAX:
+        for k in range(n):
+            aug = eliminate(k, aug)
+    else:
+        aug = lax.fori_loop(0, n, eliminate, aug)
     return aug[:, -1]
 
 

@@ -1,0 +1,76 @@
+"""XLA compiler options: compile the single-run programs faster.
+
+On the CPU, XLA generates the code of fused kernels with its *fusion emitters*
+(MLIR-based) by default. Its older LLVM emitters (``xla_cpu_use_fusion_emitters``
+off) compile this project's closed loops in about 40-60 % of the time, and run a
+single closed loop or a single solve just as fast; only *vmapped* programs (a
+Monte-Carlo batch) run slower with them, about 25 % on a 2-core CPU
+(``benchmarks/bench_compile.py`` measures both: ``emitters_*`` records). Results
+agree to rounding (the same on most programs; the LRMPC's differ in the last bit,
+~1e-16 relative, where the two emitters order a sum differently).
+
+So:
+
+* ``Controller.solve`` and :func:`lrmpc_jax.simulate` compile with
+  :data:`FAST_COMPILE` (one program each per controller and shape: their compile
+  time is what a user waits for at the start of a script);
+* :func:`lrmpc_jax.monte_carlo` keeps XLA's defaults (its run time grows with the
+  study) unless ``fast_compile=True`` (small studies, where compiling dominates:
+  ``lrmpc reproduce --quick`` uses it);
+* :func:`use_fast_compile` turns the option on for *every* program of a process
+  (through ``XLA_FLAGS``, before the first computation): the test suite does this.
+
+These are per-program options (``jax.jit(..., compiler_options=...)``): importing
+``lrmpc_jax`` changes no global setting. Other backends than the CPU ignore them.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["FAST_COMPILE", "FAST_COMPILE_FLAGS", "use_fast_compile", "fast_compile_active"]
+
+#: per-program compiler options of the fast-compiling mode (``jax.jit(compiler_options=...)``)
+FAST_COMPILE = {"xla_cpu_use_fusion_emitters": False}
+
+#: the same as ``XLA_FLAGS`` entries (every program of a process)
+FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def _backend_started() -> bool:
+    try:
+        from jax._src import xla_bridge
+    except ImportError:  # pragma: no cover - a JAX without this module: assume the worst
+        return True
+    return bool(getattr(xla_bridge, "_backends", {1: None}))
+
+
+def use_fast_compile(env=None) -> bool:
+    """Add :data:`FAST_COMPILE_FLAGS` to ``XLA_FLAGS`` (every program of this process and of
+    the processes it starts), unless ``XLA_FLAGS`` already chooses the emitters.
+
+    Call it before the first computation: XLA reads its flags once, when JAX creates the
+    backend. Returns True when the fast-compiling emitters are in effect afterwards; False
+    when ``XLA_FLAGS`` chose otherwise or the backend already existed (nothing changed).
+
+    Examples:
+        >>> import lrmpc_jax as lj
+        >>> env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+        >>> lj.compile_options.use_fast_compile(env), env["XLA_FLAGS"]  # the user's choice stays
+        (False, '--xla_cpu_use_fusion_emitters=true')
+    """
+    env = os.environ if env is None else env
+    flags = env.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" in flags:
+        return fast_compile_active(env)
+    if _backend_started():
+        return False
+    env["XLA_FLAGS"] = (flags + " " + " ".join(FAST_COMPILE_FLAGS)).strip()
+    return True
+
+
+def fast_compile_active(env=None) -> bool:
+    """Whether ``XLA_FLAGS`` turns the CPU fusion emitters off for every program."""
+    env = os.environ if env is None else env
+    flags = env.get("XLA_FLAGS", "").replace(" ", "")
+    return "--xla_cpu_use_fusion_emitters=false" in flags or "--xla_cpu_use_fusion_emitters=0" in flags
