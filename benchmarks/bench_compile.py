@@ -11,7 +11,17 @@ lowering, persistent-cache hits). Then the first
 ``simulate`` of each controller in a fresh process without any cache (compile +
 one day of 144 samples). One JSON line per measurement (median over repeats).
 
-``--smoke``: one small Monte-Carlo command and the first NMPC simulate of 3 samples.
+``--emitters``: instead, XLA's two CPU code generators side by side
+(:mod:`lrmpc_jax.compile_options`): for each controller, in fresh processes, once
+with XLA's default emitters and once with the fast-compiling ones everywhere
+(``XLA_FLAGS``), alternating ``--repeats`` times: compile seconds and run time of
+one closed loop (``simulate_core`` under ``jit``), of a Monte-Carlo batch
+(``--runs`` runs, vmapped) and of one warm-started solve, plus the largest
+difference of the trajectories between the two (rounding). One JSON line per
+measurement and mode, and the ratios fast/default.
+
+``--smoke``: one small Monte-Carlo command, the first NMPC simulate of 3 samples and
+the ``--emitters`` comparison of the NMPC (3 samples, 2 runs).
 """
 
 from __future__ import annotations
@@ -76,6 +86,83 @@ with open(sys.argv[1], "w") as f:
 """
 
 
+#: the child of ``--emitters``: compile and run the three programs of one controller
+EMITTERS_CHILD = """
+import json, sys, time
+from lrmpc_jax.compile_options import use_fast_compile, fast_compile_active
+if sys.argv[2] == "fast":
+    assert use_fast_compile(), "the fast emitters could not be set"
+import jax, jax.numpy as jnp, numpy as np
+import lrmpc_jax as lj
+from lrmpc_jax.montecarlo import _run_batch, draw_parameters, noise_keys
+from lrmpc_jax.simulate import simulate_core
+name, steps, runs, reps = sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
+prob = lj.paper_problem()
+ref = lj.case1_references(prob, steps)
+c = getattr(lj, name)(prob)
+a = (prob.x0, ref.u_ref, ref.y_ref, lj.theta_real(prob), jax.random.PRNGKey(3))
+sim = jax.jit(lambda x0, u, y, th, k: simulate_core(c, x0, u, y, th, k, 0.1, steps=steps))
+th, ks = draw_parameters(prob, jax.random.PRNGKey(2), runs), noise_keys(jax.random.PRNGKey(2), runs)
+mc = jax.jit(lambda th, ks: _run_batch(c, prob.x0, ref.u_ref, ref.y_ref, th, ks, 0.1, steps, None, "nonfinite"))
+U, Y = ref.u_ref[:prob.Np], ref.y_ref[:prob.Np]
+warm = c.init_warm(U)
+solve = jax.jit(lambda x, u, y, w: c.solve_core(x, u, y, warm=w))
+rec, arrays = {}, {}
+for label, fn, args in (("simulate", sim, a), ("montecarlo", mc, (th, ks)), ("solve", solve, (prob.x0, U, Y, warm))):
+    low = fn.lower(*args)
+    t0 = time.perf_counter()
+    exe = low.compile()
+    rec[label + "_compile_s"] = time.perf_counter() - t0
+    r = jax.block_until_ready(exe(*args))
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(exe(*args))
+        ts.append(time.perf_counter() - t0)
+    rec[label + "_run_s"] = float(np.median(ts))
+    arrays[label] = np.asarray(r.x if hasattr(r, "x") else r.u)
+np.savez(sys.argv[1], **arrays)
+rec["fast_everywhere"] = fast_compile_active()
+print(json.dumps(rec))
+"""
+
+
+def compare_emitters(em, names, steps, runs, repeats, reps, tree=None):
+    """``--emitters``: default vs fast-compiling XLA emitters, fresh processes, alternating."""
+    env = dict(os.environ, LRMPC_CACHE_DIR="off")
+    env.pop("XLA_FLAGS", None)
+    if tree:
+        env["PYTHONPATH"] = os.path.abspath(tree)
+    for name in names:
+        rows = {"default": [], "fast": []}
+        arrays = {}
+        with tempfile.TemporaryDirectory() as d:
+            for _ in range(repeats):
+                for mode in ("default", "fast"):
+                    path = os.path.join(d, f"{mode}.npz")
+                    p = subprocess.run([sys.executable, "-c", EMITTERS_CHILD, path, mode, name, str(steps), str(runs),
+                                        str(reps)], capture_output=True, text=True, timeout=1800, env=env,
+                                       cwd=tree or None)
+                    if p.returncode:
+                        raise RuntimeError(p.stderr[-3000:])
+                    rows[mode].append(json.loads(p.stdout.strip().splitlines()[-1]))
+                    with np.load(path) as z:
+                        arrays[mode] = {k: z[k] for k in z.files}
+        diff = max(float(np.max(np.abs(arrays["fast"][k] - arrays["default"][k]))) for k in arrays["default"])
+        for mode, rs in rows.items():
+            for key in rs[0]:
+                if not key.endswith("_s"):
+                    continue
+                em.emit(f"emitters_{key}", [r[key] for r in rs], controller=name, implementation=f"xla {mode} emitters",
+                        unit="s", steps=steps, runs=runs, tree=tree or ".",
+                        fast_everywhere=bool(rs[-1]["fast_everywhere"]))
+        ratios = {key: float(np.median([r[key] for r in rows["fast"]]) / np.median([r[key] for r in rows["default"]]))
+                  for key in rows["default"][0] if key.endswith("_s")}
+        em.emit("emitters_ratio_fast_over_default", [ratios["simulate_compile_s"]], controller=name,
+                implementation="jax", unit="ratio", steps=steps, runs=runs, ratios=ratios,
+                max_abs_difference=diff, tree=tree or ".")
+
+
 def run_command(args, cache_dir, out_dir, tree=None):
     env = dict(os.environ, LRMPC_CACHE_DIR=cache_dir)
     if tree:
@@ -97,8 +184,17 @@ def main():
     ap.add_argument("--commands", default=None, help=f"comma list from {', '.join(COMMANDS)} (default: all)")
     ap.add_argument("--tree", default=None,
                     help="run the commands of another checkout of the project (e.g. an older commit's worktree)")
+    ap.add_argument("--emitters", action="store_true",
+                    help="compare XLA's default and fast-compiling CPU emitters (compile and run time) instead")
+    ap.add_argument("--controllers", default="NMPC,LRMPC,RNMPC", help="with --emitters (default: all three)")
+    ap.add_argument("--runs", type=int, default=100, help="Monte-Carlo runs of the --emitters batch (default 100)")
     args = ap.parse_args()
     em = Emitter(common=smoke_fields(args))
+    if args.smoke:  # the smoke run goes through both paths
+        compare_emitters(em, ["NMPC"], 3, 2, 1, 2, args.tree)
+    elif args.emitters:
+        compare_emitters(em, args.controllers.split(","), 144, args.runs, args.repeats, 5, args.tree)
+        return
     if args.smoke:
         commands, repeats, sims, steps = SMOKE_COMMANDS, 1, ["NMPC"], 3
     else:

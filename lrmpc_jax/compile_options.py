@@ -13,7 +13,9 @@ So:
 
 * ``Controller.solve`` and :func:`lrmpc_jax.simulate` compile with
   :data:`FAST_COMPILE` (one program each per controller and shape: their compile
-  time is what a user waits for at the start of a script);
+  time is what a user waits for at the start of a script) when called at top
+  level; inside a user's ``jit``/``vmap``/``grad`` they are part of the user's
+  program (:func:`at_top_level`);
 * :func:`lrmpc_jax.monte_carlo` keeps XLA's defaults (its run time grows with the
   study) unless ``fast_compile=True`` (small studies, where compiling dominates:
   ``lrmpc reproduce --quick`` uses it);
@@ -28,13 +30,28 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["FAST_COMPILE", "FAST_COMPILE_FLAGS", "use_fast_compile", "fast_compile_active"]
+__all__ = ["FAST_COMPILE", "FAST_COMPILE_FLAGS", "at_top_level", "use_fast_compile", "fast_compile_active"]
 
 #: per-program compiler options of the fast-compiling mode (``jax.jit(compiler_options=...)``)
 FAST_COMPILE = {"xla_cpu_use_fusion_emitters": False}
 
 #: the same as ``XLA_FLAGS`` entries (every program of a process)
 FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def at_top_level() -> bool:
+    """True outside every JAX transformation (``jit``, ``vmap``, ``grad``, ...).
+
+    Only a top-level ``jax.jit`` may carry compiler options; inside a user's transformation
+    the library's jitted functions are inlined into the user's program, so they call a plain
+    ``jax.jit`` twin instead (the program is then the user's: compiled with the user's
+    options). False when this cannot be told (a JAX without the internal query)."""
+    try:
+        from jax._src import core
+    except ImportError:  # pragma: no cover
+        return False
+    query = getattr(core, "trace_state_clean", None)
+    return bool(query()) if query is not None else False
 
 
 def _backend_started() -> bool:

@@ -18,7 +18,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import _checks
-from .compile_options import FAST_COMPILE
+from .compile_options import FAST_COMPILE, at_top_level
 from .faults import check_faults
 from .simulate import _as_sequence, check_estimator, check_integral_gain, check_plant, simulate_core, split_light
 
@@ -310,7 +310,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             sh = NamedSharding(mesh, PartitionSpec("runs"))
             th = jax.device_put(th, sh)
             ks = jax.device_put(ks, sh)
-        run = _run_batch_jit_fast if fast_compile else _run_batch_jit
+        run = _run_batch_jit_fast if fast_compile and at_top_level() else _run_batch_jit
         res = run(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain, estimator,
                   **plant_kw)
         return (res._replace(**drop) if drop else res), m

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable
-from functools import partial
 from typing import Any, NamedTuple, Optional
 
 import jax
@@ -55,7 +54,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks
-from .compile_options import FAST_COMPILE
+from .compile_options import FAST_COMPILE, at_top_level
 from .faults import FaultFlags, check_faults
 from .integrate import adaptive_sample, step_sample
 
@@ -228,9 +227,10 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
     if mf is not None or af is not None:
         plant_kw.update(faults=(mf, af))
     light, light_traced = split_light(light)
-    return _simulate_jit(ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref, jnp.asarray(theta_plant, jnp.float64),
-                         key, jnp.asarray(noise_std, jnp.float64), jnp.asarray(integral_gain, jnp.float64), estimator,
-                         light_traced, steps=int(steps), light=light, fallback=fallback, **plant_kw)
+    run = _simulate_jit if at_top_level() else _simulate_jit_nested
+    return run(ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref, jnp.asarray(theta_plant, jnp.float64), key,
+               jnp.asarray(noise_std, jnp.float64), jnp.asarray(integral_gain, jnp.float64), estimator, light_traced,
+               steps=int(steps), light=light, fallback=fallback, **plant_kw)
 
 
 def split_light(light):
@@ -285,15 +285,20 @@ def check_integral_gain(integral_gain):
             raise ValueError(f"`integral_gain` must be a finite number >= 0, got {integral_gain!r}")
 
 
-@partial(jax.jit, static_argnames=("steps", "light", "fallback", "plant", "plant_max_steps"),
-         compiler_options=FAST_COMPILE)  # one closed loop: compile fast (see lrmpc_jax.compile_options)
-def _simulate_jit(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, estimator, light_traced, *,
+def _simulate(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, estimator, light_traced, *,
                   steps, light, fallback, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000,
                   faults=(None, None)):
     light = light if light_traced is None else light_traced
     return simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, steps=steps, light=light,
                          fallback=fallback, integral_gain=integral_gain, estimator=estimator, plant=plant,
                          plant_tol=plant_tol, plant_max_steps=plant_max_steps, faults=faults)
+
+
+_SIM_STATIC = ("steps", "light", "fallback", "plant", "plant_max_steps")
+#: ``simulate`` at top level: one closed loop, compiled with the fast-compiling emitters
+#: (lrmpc_jax.compile_options); ``_simulate_jit_nested`` inside a user's jit/vmap/grad
+_simulate_jit = jax.jit(_simulate, static_argnames=_SIM_STATIC, compiler_options=FAST_COMPILE)
+_simulate_jit_nested = jax.jit(_simulate, static_argnames=_SIM_STATIC)
 
 
 def _takes_valid(estimator):

@@ -88,3 +88,21 @@ def test_fast_options_change_the_compiler_not_the_answers(tmp_path):
                                    err_msg=f"{k}: monte_carlo fast_compile=True vs False")
     for name in ("NMPC", "LRMPC"):  # the batch's first run is a closed loop like the single one
         assert a[f"{name}_mc0_x"].shape[1:] == a[f"{name}_sim_x"].shape
+
+
+def test_cli_montecarlo_passes_fast_compile(monkeypatch, tmp_path):
+    from lrmpc_jax.app.cli import main
+
+    seen = []
+    real = lj.monte_carlo
+
+    def spy(*a, **k):
+        seen.append(k.get("fast_compile"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(lj, "monte_carlo", spy)
+    for extra in ([], ["--fast-compile"]):
+        main(["montecarlo", "--runs", "2", "--steps", "2", "--controllers", "nmpc", "--out", str(tmp_path / "mc"),
+              *extra])
+    assert seen == [False, True]
+    assert (tmp_path / "mc").is_dir()

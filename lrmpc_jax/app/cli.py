@@ -116,7 +116,7 @@ def _cmd_montecarlo(args):
         r = lj.monte_carlo(ctrls[n], key, n_runs=args.runs, spread=args.spread, steps=args.steps, light=light,
                            noise_std=args.noise, chunk_size="auto" if args.chunk_size is None else args.chunk_size,
                            integral_gain=args.integral_gain, out=study, resume=args.resume,
-                           progress=main_process)
+                           progress=main_process, fast_compile=args.fast_compile)
         jax.block_until_ready(r)
         results[n] = jax.device_get(r)
         summary[n] = lj.summarize(results[n]) | {"wall_time_s_incl_compile": time.perf_counter() - t0}
@@ -281,6 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="K_I (1/day) of the offset-free integral action (beyond the paper; default 0: off)")
     m.add_argument("--out", default="results/montecarlo",
                    help="output folder; the runs are stored there chunk by chunk (study/<controller>/)")
+    m.add_argument("--fast-compile", action="store_true",
+                   help="compile with XLA's faster-compiling CPU emitters: about half the compile time, about "
+                        "25%% more run time per run (worth it below ~100 runs; see lrmpc_jax.compile_options)")
     m.add_argument("--resume", action="store_true",
                    help="continue the studies in --out (same settings), computing only the missing chunks; "
                         "without it they are started afresh")

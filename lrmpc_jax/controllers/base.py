@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import abc
 import math
-from functools import partial
 from typing import ClassVar
 
 import jax
@@ -58,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _checks
-from ..compile_options import FAST_COMPILE
+from ..compile_options import FAST_COMPILE, at_top_level
 from ..sensitivity import check_mpc_inputs
 
 __all__ = ["COMMON_FIELDS", "shift", "warm_u", "warm_from_reference", "check_options", "Controller", "fallback"]
@@ -158,7 +157,8 @@ class Controller(abc.ABC):
             _checks.check_array("warm", warm, prob.u_shape)
         if u_prev is not None and _checks.is_concrete(u_prev):
             _checks.check_array("u_prev", u_prev, () if prob.model.nu == 1 else (prob.model.nu,))
-        return _jit_solve(self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm, _f64(u_prev))
+        run = _jit_solve if at_top_level() else _jit_solve_nested
+        return run(self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm, _f64(u_prev))
 
     def _common(self, u, value, converged, status, fallback, iterations):
         """The six common fields as a dict (type-normalised)."""
@@ -182,9 +182,14 @@ def _f64(a):
     return np.asarray(a, np.float64)
 
 
-@partial(jax.jit, compiler_options=FAST_COMPILE)  # see lrmpc_jax.compile_options
-def _jit_solve(ctrl, x, u_ref, y_ref, w, warm, u_prev):
+def _solve(ctrl, x, u_ref, y_ref, w, warm, u_prev):
     return ctrl.solve_core(x, u_ref, y_ref, w, warm, u_prev)
+
+
+#: ``ctrl.solve`` at top level: compiled with the fast-compiling emitters (lrmpc_jax.compile_options)
+_jit_solve = jax.jit(_solve, compiler_options=FAST_COMPILE)
+#: ``ctrl.solve`` inside a user's jit/vmap/grad (a nested jit may not carry compiler options)
+_jit_solve_nested = jax.jit(_solve)
 
 
 def fallback(ok, u, u_ref, u_min, u_max):
