@@ -2,9 +2,9 @@
 
 On the CPU, XLA generates the code of fused kernels with its *fusion emitters*
 (MLIR-based) by default. Its older LLVM emitters (``xla_cpu_use_fusion_emitters``
-off) compile this project's closed loops in about 40-60 % of the time, and run a
-single closed loop or a single solve just as fast; only *vmapped* programs (a
-Monte-Carlo batch) run slower with them, about 25 % on a 2-core CPU
+off) compile this project's programs in 45-85 % of the time (median about 60 %),
+and run a single closed loop or a single solve as fast (within the noise); only
+*vmapped* programs (a Monte-Carlo batch) run slower with them, 10-35 % on a 2-core CPU
 (``benchmarks/bench_compile.py`` measures both: ``emitters_*`` records). Results
 agree to rounding (the same on most programs; the LRMPC's differ in the last bit,
 ~1e-16 relative, where the two emitters order a sum differently).

@@ -190,7 +190,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             same controller, key, draws and settings; else ValueError naming the field).
         progress: progress bar over the chunks of a study (default: on with ``out``).
         fast_compile: compile the batch with XLA's faster-compiling CPU emitters
-            (:mod:`lrmpc_jax.compile_options`): about half the compile time, about 25 %
+            (:mod:`lrmpc_jax.compile_options`): about 0.6x the compile time, 10-35 %
             more run time per run on a 2-core CPU, results the same to rounding. Worth it
             for small studies (tens of runs), where compiling dominates.
 

@@ -282,8 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--out", default="results/montecarlo",
                    help="output folder; the runs are stored there chunk by chunk (study/<controller>/)")
     m.add_argument("--fast-compile", action="store_true",
-                   help="compile with XLA's faster-compiling CPU emitters: about half the compile time, about "
-                        "25%% more run time per run (worth it below ~100 runs; see lrmpc_jax.compile_options)")
+                   help="compile with XLA's faster-compiling CPU emitters: about 0.6x the compile time, 10-35%% "
+                        "more run time per run (worth it below ~100 runs; see lrmpc_jax.compile_options)")
     m.add_argument("--resume", action="store_true",
                    help="continue the studies in --out (same settings), computing only the missing chunks; "
                         "without it they are started afresh")
