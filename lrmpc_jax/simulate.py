@@ -286,8 +286,8 @@ def check_integral_gain(integral_gain):
 
 
 def _simulate(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain, estimator, light_traced, *,
-                  steps, light, fallback, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000,
-                  faults=(None, None)):
+              steps, light, fallback, plant="rk4", plant_tol=(1e-8, 1e-10), plant_max_steps=2000,
+              faults=(None, None)):
     light = light if light_traced is None else light_traced
     return simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, steps=steps, light=light,
                          fallback=fallback, integral_gain=integral_gain, estimator=estimator, plant=plant,

@@ -272,3 +272,29 @@ def test_failure_cases_under_jit_report_status():
     bad = core(jnp.eye(2), jnp.array([jnp.nan, 0.0]), lo, hi)
     assert not bool(bad.converged) and int(bad.status) == RESULTS.NONFINITE
     assert np.all(np.isfinite(np.asarray(bad.z))) and np.all(np.abs(np.asarray(bad.z)) <= 1.0)
+
+
+@pytest.mark.parametrize("n, m", [(3, 2), (6, 3), (10, 5)])  # below and above UNROLL_MAX (unrolled / fori_loop)
+def test_quasidefinite_elimination_matches_numpy(n, m):
+    from lrmpc_jax.solvers.qp import UNROLL_MAX, _solve_quasidefinite
+
+    assert (n + m <= UNROLL_MAX) == (n == 3)  # the shapes reach both code paths
+
+    rng = np.random.default_rng(7 + n)
+    B = 5
+    Ks, rs = [], []
+    for _ in range(B):
+        L = rng.normal(size=(n, n))
+        P = L @ L.T + 0.1 * np.eye(n)
+        R = rng.normal(size=(m, n))
+        D = np.diag(np.exp(rng.uniform(np.log(1e-8), 0.0, size=m)))
+        Ks.append(np.block([[P, R.T], [R, -D]]))
+        rs.append(rng.normal(size=n + m))
+    Ks, rs = np.stack(Ks), np.stack(rs)
+    ref = np.linalg.solve(Ks, rs[..., None])[..., 0]
+    batched = np.asarray(jax.jit(jax.vmap(_solve_quasidefinite))(Ks, rs))
+    for b in range(B):
+        one = np.asarray(jax.jit(_solve_quasidefinite)(Ks[b], rs[b]))
+        scale = np.abs(ref[b]).max() * np.linalg.cond(Ks[b])
+        np.testing.assert_allclose(one, ref[b], atol=1e-13 * scale)
+        np.testing.assert_array_equal(batched[b], one)  # vmapped: the same arithmetic per instance

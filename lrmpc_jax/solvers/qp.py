@@ -67,8 +67,8 @@ class QPSolution(NamedTuple):
 #: KKT systems up to this size are eliminated by a Python-unrolled sequence of rank-1 updates
 #: (fastest at run time); larger ones by a ``lax.fori_loop`` over the pivots: the same arithmetic
 #: in the same order (bit-identical results), but one loop body in the compiled program instead
-#: of n copies (the LRMPC's augmented systems, n = 2 Np on the paper's problem, compile in about
-#: half the time this way; ``benchmarks/bench_compile.py`` measures it).
+#: of n copies (with the LRMPC's augmented systems, n = 2 Np on the paper's problem, its programs
+#: compile about 25 % faster this way).
 UNROLL_MAX = 6
 
 
