@@ -24,6 +24,9 @@ So:
 
 These are per-program options (``jax.jit(..., compiler_options=...)``): importing
 ``lrmpc_jax`` changes no global setting. Other backends than the CPU ignore them.
+``LRMPC_FAST_COMPILE=0`` in the environment before ``lrmpc_jax`` is imported turns
+them off (XLA's default emitters everywhere, e.g. to get exactly the digits of
+earlier versions, or if the older emitters misbehave on a platform).
 """
 
 from __future__ import annotations
@@ -32,8 +35,18 @@ import os
 
 __all__ = ["FAST_COMPILE", "FAST_COMPILE_FLAGS", "at_top_level", "use_fast_compile", "fast_compile_active"]
 
-#: per-program compiler options of the fast-compiling mode (``jax.jit(compiler_options=...)``)
-FAST_COMPILE = {"xla_cpu_use_fusion_emitters": False}
+_OFF = ("0", "false", "no", "off")
+
+
+def _env_off(env=None) -> bool:
+    """``LRMPC_FAST_COMPILE=0`` (or false/no/off): XLA's default emitters everywhere."""
+    env = os.environ if env is None else env
+    return env.get("LRMPC_FAST_COMPILE", "").strip().lower() in _OFF
+
+
+#: per-program compiler options of the fast-compiling mode (``jax.jit(compiler_options=...)``);
+#: ``None`` (XLA's defaults, the digits of earlier versions) when ``LRMPC_FAST_COMPILE=0`` is set at import
+FAST_COMPILE = None if _env_off() else {"xla_cpu_use_fusion_emitters": False}
 
 #: the same as ``XLA_FLAGS`` entries (every program of a process)
 FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
@@ -64,7 +77,8 @@ def _backend_started() -> bool:
 
 def use_fast_compile(env=None) -> bool:
     """Add :data:`FAST_COMPILE_FLAGS` to ``XLA_FLAGS`` (every program of this process and of
-    the processes it starts), unless ``XLA_FLAGS`` already chooses the emitters.
+    the processes it starts), unless ``XLA_FLAGS`` already chooses the emitters or
+    ``LRMPC_FAST_COMPILE=0`` is set.
 
     Call it before the first computation: XLA reads its flags once, when JAX creates the
     backend. Returns True when the fast-compiling emitters are in effect afterwards; False
@@ -78,6 +92,8 @@ def use_fast_compile(env=None) -> bool:
     """
     env = os.environ if env is None else env
     flags = env.get("XLA_FLAGS", "")
+    if _env_off(env):
+        return False
     if "xla_cpu_use_fusion_emitters" in flags:
         return fast_compile_active(env)
     if _backend_started():

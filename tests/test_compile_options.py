@@ -32,9 +32,22 @@ def test_use_fast_compile_respects_the_user_and_the_backend(monkeypatch):
     assert C.fast_compile_active(env)
     mine = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
     assert C.use_fast_compile(mine) is False and mine["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    off = {"LRMPC_FAST_COMPILE": "0"}
+    assert C.use_fast_compile(off) is False and "XLA_FLAGS" not in off
     monkeypatch.setattr(C, "_backend_started", lambda: True)
     late = {}
     assert C.use_fast_compile(late) is False and "XLA_FLAGS" not in late
+
+
+def test_env_switch_turns_the_per_program_options_off():
+    code = ("import lrmpc_jax as lj; u = lj.solve_box_qp([[2.0]], [-1.0], [0.0], [1.0]).z; "
+            "print(lj.compile_options.FAST_COMPILE, bool(abs(float(u[0]) - 0.5) < 1e-12))")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    for value, expected in (("0", "None"), ("1", "{'xla_cpu_use_fusion_emitters': False}")):
+        p = subprocess.run([sys.executable, "-c", code], env=dict(env, LRMPC_FAST_COMPILE=value), capture_output=True,
+                           text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-2000:]
+        assert p.stdout.split(" True")[0].strip() == expected
 
 
 def test_monte_carlo_checks_fast_compile(prob):
