@@ -5,10 +5,9 @@ import os
 # time, the same results to rounding). Subprocesses (command-line runs, benchmark smoke runs,
 # notebook kernels) inherit it through XLA_FLAGS. LRMPC_FAST_COMPILE=0 runs with XLA's defaults
 # (tests/test_compile_options.py compares the two in fresh processes either way).
-if os.environ.get("LRMPC_FAST_COMPILE", "1").strip().lower() not in ("0", "false", "no", "off"):
-    from lrmpc_jax.compile_options import use_fast_compile
+from lrmpc_jax.compile_options import use_fast_compile
 
-    use_fast_compile()
+use_fast_compile()
 
 import jax
 
