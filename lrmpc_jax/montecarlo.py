@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import _checks
+from . import _checks, program_store
 from .compile_options import FAST_COMPILE, at_top_level
 from .faults import check_faults
 from .simulate import _as_sequence, check_estimator, check_integral_gain, check_plant, simulate_core, split_light
@@ -311,8 +311,9 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             th = jax.device_put(th, sh)
             ks = jax.device_put(ks, sh)
         run = _run_batch_jit_fast if fast_compile and at_top_level() else _run_batch_jit
-        res = run(ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps, light, fallback, integral_gain, estimator,
-                  **plant_kw)
+        res = program_store.call(run, _BATCH_STATIC, ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps=steps,
+                                 light=light, fallback=fallback, integral_gain=integral_gain, estimator=estimator,
+                                 **plant_kw)
         return (res._replace(**drop) if drop else res), m
 
     if out is not None:

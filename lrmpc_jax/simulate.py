@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import _checks
+from . import _checks, program_store
 from .compile_options import FAST_COMPILE, at_top_level
 from .faults import FaultFlags, check_faults
 from .integrate import adaptive_sample, step_sample
@@ -228,9 +228,10 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
         plant_kw.update(faults=(mf, af))
     light, light_traced = split_light(light)
     run = _simulate_jit if at_top_level() else _simulate_jit_nested
-    return run(ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref, jnp.asarray(theta_plant, jnp.float64), key,
-               jnp.asarray(noise_std, jnp.float64), jnp.asarray(integral_gain, jnp.float64), estimator, light_traced,
-               steps=int(steps), light=light, fallback=fallback, **plant_kw)
+    return program_store.call(run, _SIM_STATIC, ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref,
+                              jnp.asarray(theta_plant, jnp.float64), key, jnp.asarray(noise_std, jnp.float64),
+                              jnp.asarray(integral_gain, jnp.float64), estimator, light_traced,
+                              steps=int(steps), light=light, fallback=fallback, **plant_kw)
 
 
 def split_light(light):

@@ -374,6 +374,13 @@ def _enable_compilation_cache():
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     except Exception:  # an older/newer JAX without these options: run uncached
         return None
+    if os.environ.get("LRMPC_PROGRAM_STORE", "").strip().lower() not in _CACHE_OFF:
+        from .. import program_store  # compiled programs themselves: a rerun skips tracing and lowering too
+
+        try:
+            program_store.enable(os.path.join(path, "programs"))
+        except OSError as e:
+            print(f"lrmpc: program store off ({e})", file=sys.stderr)
     return path
 
 
@@ -387,6 +394,10 @@ def _report_compiles(stats, args):
     if jax.process_index() != 0:  # several processes (jax.distributed): process 0 reports
         return
     snap = stats.snapshot()
+    from .. import program_store
+
+    store = program_store.stats()
+    snap["program_store"] = dict(store, folder=program_store.folder())
     out = getattr(args, "out", None)
     if out and os.path.isdir(out):
         with open(os.path.join(out, f"compile_stats_{args.cmd}.json"), "w") as f:
@@ -394,6 +405,9 @@ def _report_compiles(stats, args):
     print(f"compiled {snap['programs']} XLA programs in {snap['compile_s']:.1f} s "
           f"(tracing {snap['trace_s']:.1f} s, lowering {snap['lower_s']:.1f} s; "
           f"{snap['cache_hits']} read from the persistent cache)", file=sys.stderr)
+    if program_store.folder() is not None:
+        print(f"program store: {store['loaded']} programs loaded ({store['load_s']:.1f} s), {store['stored']} stored, "
+              f"{store['uncacheable']} calls not storable", file=sys.stderr)
 
 
 def main(argv=None) -> int:

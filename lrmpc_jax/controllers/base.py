@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _checks
+from .. import _checks, program_store
 from ..compile_options import FAST_COMPILE, at_top_level
 from ..sensitivity import check_mpc_inputs
 
@@ -158,7 +158,7 @@ class Controller(abc.ABC):
         if u_prev is not None and _checks.is_concrete(u_prev):
             _checks.check_array("u_prev", u_prev, () if prob.model.nu == 1 else (prob.model.nu,))
         run = _jit_solve if at_top_level() else _jit_solve_nested
-        return run(self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm, _f64(u_prev))
+        return program_store.call(run, (), self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm, _f64(u_prev))
 
     def _common(self, u, value, converged, status, fallback, iterations):
         """The six common fields as a dict (type-normalised)."""

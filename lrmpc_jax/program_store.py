@@ -1,0 +1,428 @@
+"""A store of compiled programs that outlives the process: a rerun skips tracing, lowering and compiling.
+
+JAX's persistent compilation cache saves XLA's *compile* step on a rerun, but its key is
+the lowered program, so every rerun still traces and lowers each program first: for
+``lrmpc reproduce --quick`` about 12 s of its 25 s rerun. This store keeps the compiled
+executable itself (``jax.experimental.serialize_executable``) under a key computed from
+the *call* (which function, the structure and static data of its arguments, the shapes
+and dtypes of its arrays, the versions and sources involved), so a rerun loads it in a
+few hundred milliseconds. The executable is the same one a plain ``jax.jit`` call
+compiles, so results are bit-for-bit those of an uncached run.
+
+The library never turns it on by itself. The ``lrmpc`` command line does (in a
+``programs/`` subfolder of its cache folder, see ``README.md``; ``LRMPC_CACHE_DIR=off``
+or ``LRMPC_PROGRAM_STORE=off`` turns it off); a script can call :func:`enable`.
+
+The key. A call is stored only when everything that shapes its program can be written
+down stably across processes; otherwise it runs as a plain jitted call (counted in
+:func:`stats` as ``uncacheable``). The key holds
+
+* the versions of Python, jax, jaxlib, numpy and the JAX libraries used here, a hash of
+  every source file of ``lrmpc_jax``, the backend and device, ``XLA_FLAGS``, JAX's
+  tracing configuration and this package's compiler options;
+* the jitted function (module, name);
+* every pytree node type of the arguments with its static (auxiliary) data, and every
+  static argument, written by :func:`describe`: numbers, strings, tuples, dicts,
+  NumPy arrays (by content), dataclasses and named tuples field by field, functions by
+  module, name, bytecode, constants, defaults, closure contents and the globals they read
+  (for functions outside ``lrmpc_jax``, whose sources are hashed as a whole). Anything
+  else (an object without a stable description) makes the call uncacheable;
+* the shape, dtype and weak type of every array argument.
+
+Only calls at top level (outside every JAX transformation), in a single process on a
+single device, are stored. Files are written atomically (a reader never sees half a
+file); a file that cannot be read is ignored and rewritten. Each file is a pickle: point
+the store only at a folder you trust, as for any cache of executables.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import enum
+import functools
+import hashlib
+import os
+import pickle
+import sys
+import threading
+import time
+import types
+
+import jax
+import numpy as np
+
+__all__ = ["enable", "disable", "folder", "call", "describe", "stats", "Uncacheable"]
+
+_FORMAT = 1
+_lock = threading.Lock()
+_compile_lock = threading.Lock()
+_state = {"folder": None}
+_MEMORY: dict = {}  # key -> jax.stages.Compiled (this process)
+_KEYS: dict = {}  # (function, treedef, avals, static) -> key, so a repeated call skips describing
+_STATS = {"loaded": 0, "stored": 0, "reused": 0, "uncacheable": 0, "load_s": 0.0, "store_s": 0.0, "errors": 0}
+
+
+class Uncacheable(Exception):
+    """An argument has no stable description (see :func:`describe`)."""
+
+
+def enable(path: str) -> str:
+    """Keep compiled programs in ``path`` (created if needed) from now on; returns it."""
+    os.makedirs(path, exist_ok=True)
+    _state["folder"] = path
+    return path
+
+
+def disable() -> None:
+    """Stop using the store (programs already loaded in this process stay in memory)."""
+    _state["folder"] = None
+
+
+def folder():
+    """The store's folder, or None when it is off."""
+    return _state["folder"]
+
+
+def stats() -> dict:
+    """Counts of this process: programs ``loaded`` from the folder, ``stored`` to it (compiled
+    here), ``reused`` from memory, calls that were ``uncacheable``, seconds loading / storing,
+    and ``errors`` (unreadable or unwritable files, each one handled as a miss)."""
+    with _lock:
+        return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in _STATS.items()}
+
+
+# ----------------------------------------------------------------------------- describing values
+
+def _qualname(obj) -> str:
+    return f"{getattr(obj, '__module__', '?')}.{getattr(obj, '__qualname__', getattr(obj, '__name__', '?'))}"
+
+
+def _digest(b: bytes) -> str:
+    return hashlib.sha256(b).hexdigest()[:24]
+
+
+def _describe_code(co, seen) -> str:
+    consts = ",".join(_describe_code(c, seen) if isinstance(c, types.CodeType) else describe(c, seen)
+                      for c in co.co_consts)
+    return f"code({_digest(co.co_code)};{co.co_names};{consts})"
+
+
+def _own(module) -> bool:
+    return module == "lrmpc_jax" or str(module).startswith("lrmpc_jax.")
+
+
+def _library(module) -> bool:
+    """Modules whose code is pinned by the versions in the key (not described further)."""
+    root = str(module).split(".")[0]
+    return root in ("jax", "jaxlib", "numpy", "scipy", "diffrax", "equinox", "optax", "jaxopt", "lineax",
+                    "optimistix", "builtins", "math", "operator", "functools")
+
+
+def _describe_function(fn, seen) -> str:
+    parts = [f"fn:{_qualname(fn)}", _describe_code(fn.__code__, seen), describe(fn.__defaults__, seen),
+             describe(fn.__kwdefaults__, seen)]
+    if fn.__closure__:
+        cells = []
+        for c in fn.__closure__:
+            try:
+                cells.append(describe(c.cell_contents, seen))
+            except ValueError:  # an empty cell
+                cells.append("<empty>")
+        parts.append("closure(" + ",".join(cells) + ")")
+    if not _own(fn.__module__):  # lrmpc_jax's own globals are pinned by its source hash
+        g = fn.__globals__
+        used = []
+        for name in fn.__code__.co_names:
+            if name in g:
+                v = g[name]
+                used.append(f"{name}=" + (f"module:{v.__name__}" if isinstance(v, types.ModuleType)
+                                           else describe(v, seen)))
+        parts.append("globals(" + ",".join(used) + ")")
+    return "(" + ";".join(parts) + ")"
+
+
+def describe(obj, seen=None) -> str:
+    """A description of ``obj`` that is the same in every process for equal values, or
+    :class:`Uncacheable` (see the module docstring for what is described and how)."""
+    if seen is None:
+        seen = set()
+    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)) and type(obj) in (
+            bool, int, float, complex, str, bytes):
+        return f"{type(obj).__name__}:{obj!r}"
+    if isinstance(obj, enum.Enum):
+        return f"enum:{_qualname(type(obj))}.{obj.name}"
+    if isinstance(obj, np.dtype):
+        return f"dtype:{obj.str}"
+    if isinstance(obj, (np.ndarray, np.generic)):
+        a = np.asarray(obj)
+        if a.dtype == object:
+            raise Uncacheable("an object array")
+        return f"array:{a.dtype.str}{a.shape}:{_digest(np.ascontiguousarray(a).tobytes())}"
+    if isinstance(obj, jax.Array):
+        if isinstance(obj, jax.core.Tracer):
+            raise Uncacheable("a traced value in static data")
+        return describe(np.asarray(obj), seen)
+    if isinstance(obj, type):
+        return f"type:{_qualname(obj)}"
+    if isinstance(obj, types.ModuleType):
+        return f"module:{obj.__name__}"
+    ident = id(obj)
+    if ident in seen:  # a cycle (a function reading itself from its globals, ...)
+        return f"<cycle:{_qualname(obj) if hasattr(obj, '__qualname__') else type(obj).__name__}>"
+    seen = seen | {ident}
+    if type(obj) in (tuple, list):
+        return f"{type(obj).__name__}(" + ",".join(describe(v, seen) for v in obj) + ")"
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):  # a named tuple
+        return f"nt:{_qualname(type(obj))}(" + ",".join(describe(v, seen) for v in obj) + ")"
+    if type(obj) is dict:
+        items = sorted((describe(k, seen), describe(v, seen)) for k, v in obj.items())
+        return "dict(" + ",".join(f"{k}:{v}" for k, v in items) + ")"
+    if type(obj) in (set, frozenset):
+        return f"{type(obj).__name__}(" + ",".join(sorted(describe(v, seen) for v in obj)) + ")"
+    if dataclasses.is_dataclass(obj):
+        fields = ",".join(f"{f.name}={describe(getattr(obj, f.name), seen)}" for f in dataclasses.fields(obj))
+        return f"dc:{_qualname(type(obj))}({fields})"
+    if isinstance(obj, functools.partial):
+        return (f"partial({describe(obj.func, seen)};{describe(obj.args, seen)};"
+                f"{describe(dict(obj.keywords), seen)})")
+    if isinstance(obj, types.MethodType):
+        return f"method({describe(obj.__func__, seen)};{describe(obj.__self__, seen)})"
+    if isinstance(obj, types.FunctionType):
+        if _library(obj.__module__):
+            return f"fn:{_qualname(obj)}"
+        return _describe_function(obj, seen)
+    if callable(obj) and _library(getattr(obj, "__module__", None)) and hasattr(obj, "__qualname__"):
+        return f"lib:{_qualname(obj)}"  # builtins, ufuncs, jax's jitted functions (jnp.sin, ...)
+    raise Uncacheable(f"no stable description of a {type(obj).__name__}")
+
+
+def _describe_tree(treedef, seen) -> str:
+    data = treedef.node_data()
+    children = treedef.children()
+    if data is None:
+        return "*"
+    typ, aux = data
+    return f"{_qualname(typ)}[{describe(aux, seen)}](" + ",".join(_describe_tree(c, seen) for c in children) + ")"
+
+
+@functools.cache
+def _environment() -> str:
+    from importlib import metadata
+
+    from . import compile_options
+
+    versions = []
+    for dist in ("jax", "jaxlib", "numpy", "scipy", "diffrax", "equinox", "optax", "jaxopt", "lineax",
+                 "optimistix"):
+        try:
+            versions.append(f"{dist}={metadata.version(dist)}")
+        except metadata.PackageNotFoundError:
+            versions.append(f"{dist}=-")
+    root = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        for fn in sorted(filenames):
+            if fn.endswith(".py"):
+                path = os.path.join(dirpath, fn)
+                h.update(os.path.relpath(path, root).encode())
+                with open(path, "rb") as f:
+                    h.update(f.read())
+    dev = jax.devices()[0]
+    try:
+        import re
+
+        from jax._src import config as jax_config
+
+        trace = re.sub(r" at 0x[0-9a-f]+", "", repr(jax_config.trace_context()))
+    except Exception:  # pragma: no cover - a JAX without it
+        trace = "?"
+    return ";".join([f"format={_FORMAT}", f"python={sys.version_info[:3]}", *versions, f"src={h.hexdigest()}",
+                     f"device={dev.platform}/{getattr(dev, 'device_kind', '?')}/{dev.client.platform_version}",
+                     f"xla_flags={os.environ.get('XLA_FLAGS', '')}", f"options={compile_options.FAST_COMPILE}",
+                     f"trace={trace}"])
+
+
+def _aval(x) -> tuple:
+    a = jax.typeof(x)
+    return (tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False)))
+
+
+def _key(fn, args, dyn_kwargs, static_kwargs):
+    """(key, digest) of a call, or None when it cannot be stored."""
+    leaves, treedef = jax.tree_util.tree_flatten((args, dyn_kwargs))
+    avals = tuple(_aval(x) for x in leaves)
+    static_items = tuple(sorted(static_kwargs.items()))
+    memo = (id(fn), treedef, avals, static_items)
+    try:
+        hit = _KEYS.get(memo)
+    except TypeError:  # unhashable static data
+        hit = None
+        memo = None
+    if hit is not None:
+        return hit
+    try:
+        text = "|".join([_environment(), f"fn:{_qualname(getattr(fn, '__wrapped__', fn))}",
+                         _describe_tree(treedef, set()), repr(avals),
+                         describe({k: v for k, v in static_items}, set())])
+    except (Uncacheable, RecursionError):
+        return None
+    out = (text, hashlib.sha256(text.encode()).hexdigest())
+    if memo is not None:
+        _KEYS[memo] = out
+    return out
+
+
+# ----------------------------------------------------------------------------- the store
+
+
+def _skeleton(out_tree):
+    return jax.tree_util.tree_unflatten(out_tree, list(range(out_tree.num_leaves)))
+
+
+def _runtime_ready():
+    """What JAX sets up while *lowering* a program and a loaded one needs as well: the CPU LAPACK
+    kernels (eigh, Cholesky, ...) get their function pointers on the first lowering of a
+    linear-algebra call; without it a loaded executable crashes in its first LAPACK call."""
+    try:
+        from jax._src.lax import linalg
+    except ImportError:  # pragma: no cover
+        return
+    init = getattr(linalg, "initialize_lapack", None)
+    if init is not None:
+        init()
+
+
+def _load(path, text, in_tree):
+    from jax.experimental import serialize_executable
+
+    with open(path, "rb") as f:
+        fmt, stored_text, blob, skeleton = pickle.load(f)
+    if fmt != _FORMAT or stored_text != text:
+        return None
+    out_tree = jax.tree_util.tree_structure(pickle.loads(skeleton))
+    _runtime_ready()
+    return serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
+
+
+def _store(path, text, compiled):
+    from jax.experimental import serialize_executable
+
+    blob, _, out_tree = serialize_executable.serialize(compiled)
+    skeleton = pickle.dumps(_skeleton(out_tree))
+    pickle.loads(skeleton)  # the output types must load back (module-level classes)
+    tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump((_FORMAT, text, blob, skeleton), f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, path)
+
+
+_HITS = [0, False]
+
+
+def _persistent_hits() -> int:
+    """JAX persistent-cache hits so far in this process (a listener registered on first use)."""
+    if not _HITS[1]:
+        import jax.monitoring
+
+        def on_event(event, **kw):
+            if event == "/jax/compilation_cache/cache_hits":
+                _HITS[0] += 1
+
+        jax.monitoring.register_event_listener(on_event)
+        _HITS[1] = True
+    return _HITS[0]
+
+
+@contextlib.contextmanager
+def _fresh_compile():
+    """Compile without reading JAX's persistent compilation cache (it is still written): on the
+    CPU, an executable loaded from that cache serializes without its kernels, so what goes
+    into the store must be compiled here. Where JAX has no such internal hook, the caller
+    notices the cache hit instead and does not store the program."""
+    try:
+        from jax._src import compiler
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    original = getattr(compiler, "_cache_read", None)
+    if original is None:  # pragma: no cover - another JAX
+        yield
+        return
+    with _compile_lock:
+        compiler._cache_read = lambda *a, **k: (None, None)
+        try:
+            yield
+        finally:
+            compiler._cache_read = original
+
+
+def _storable() -> bool:
+    from .compile_options import at_top_level
+
+    return at_top_level() and jax.process_count() == 1 and jax.device_count() == 1
+
+
+def call(fn, static_names, *args, **kwargs):
+    """``fn(*args, **kwargs)`` for a ``jax.jit``-ed ``fn`` whose static arguments are the
+    keyword arguments named in ``static_names`` (positional arguments are all traced):
+    through the store when it is on and the call can be stored (see the module
+    docstring), else the plain call."""
+    static_kwargs = {k: v for k, v in kwargs.items() if k in static_names}
+    dyn_kwargs = {k: v for k, v in kwargs.items() if k not in static_names}
+    base = _state["folder"]
+    if base is None:
+        return fn(*args, **dyn_kwargs, **static_kwargs)
+    if not _storable():
+        return fn(*args, **dyn_kwargs, **static_kwargs)
+    k = _key(fn, args, dyn_kwargs, static_kwargs)
+    if k is None:
+        with _lock:
+            _STATS["uncacheable"] += 1
+        return fn(*args, **dyn_kwargs, **static_kwargs)
+    text, digest = k
+    in_tree = jax.tree_util.tree_structure((args, dyn_kwargs))
+    compiled = _MEMORY.get(digest)
+    if compiled is not None:
+        if compiled.in_tree != in_tree:  # equal descriptions, unequal static objects (two equal closures)
+            return fn(*args, **dyn_kwargs, **static_kwargs)
+        with _lock:
+            _STATS["reused"] += 1
+        return compiled(*args, **dyn_kwargs)
+    path = os.path.join(base, digest + ".program")
+    if os.path.exists(path):
+        t0 = time.perf_counter()
+        try:
+            compiled = _load(path, text, in_tree)
+        except Exception:  # unreadable, truncated by a crash, another format: recompile and rewrite
+            compiled = None
+            with _lock:
+                _STATS["errors"] += 1
+        if compiled is not None:
+            with _lock:
+                _STATS["loaded"] += 1
+                _STATS["load_s"] += time.perf_counter() - t0
+            _MEMORY[digest] = compiled
+            return compiled(*args, **dyn_kwargs)
+    hits = _persistent_hits()
+    with _fresh_compile():
+        compiled = fn.lower(*args, **dyn_kwargs, **static_kwargs).compile()
+    if _persistent_hits() != hits:  # read from JAX's cache after all: such an executable does not serialize
+        _MEMORY[digest] = compiled
+        return compiled(*args, **dyn_kwargs)
+    if compiled.in_tree != in_tree:  # not the layout this store assumes: run it, do not store it
+        with _lock:
+            _STATS["uncacheable"] += 1
+        return compiled(*args, **dyn_kwargs)
+    t0 = time.perf_counter()
+    try:
+        _store(path, text, compiled)
+        with _lock:
+            _STATS["stored"] += 1
+            _STATS["store_s"] += time.perf_counter() - t0
+    except Exception:  # a full disk, an executable that cannot be serialized, ...: run unstored
+        with _lock:
+            _STATS["errors"] += 1
+    _MEMORY[digest] = compiled
+    return compiled(*args, **dyn_kwargs)
