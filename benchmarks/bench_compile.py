@@ -9,7 +9,9 @@ wall time of the process and the compile breakdown the command writes
 (``compile_stats_<command>.json``: XLA programs, seconds compiling, tracing and
 lowering, persistent-cache hits). Then the first
 ``simulate`` of each controller in a fresh process without any cache (compile +
-one day of 144 samples). One JSON line per measurement (median over repeats).
+one day of 144 samples), and the same in a second process whose program store
+(:mod:`lrmpc_jax.program_store`) the first one filled. One JSON line per measurement
+(median over repeats).
 
 ``--emitters``: instead, XLA's two CPU code generators side by side
 (:mod:`lrmpc_jax.compile_options`): for each controller, in fresh processes, once
@@ -81,6 +83,11 @@ from lrmpc_jax.app import cli
 t0 = time.perf_counter()
 cli.main(sys.argv[2:])
 n["command_s"] = time.perf_counter() - t0
+try:  # programs loaded from the command's program store (absent in older checkouts)
+    from lrmpc_jax import program_store
+    n["store_loaded"] = program_store.stats()["loaded"]
+except ImportError:
+    n["store_loaded"] = None
 with open(sys.argv[1], "w") as f:
     json.dump(n, f)
 """
@@ -130,6 +137,7 @@ print(json.dumps(rec))
 def compare_emitters(em, names, steps, runs, repeats, reps, tree=None):
     """``--emitters``: default vs fast-compiling XLA emitters, fresh processes, alternating."""
     env = dict(os.environ, LRMPC_CACHE_DIR="off")
+    env.pop("LRMPC_PROGRAM_STORE", None)  # only the command's own store (in its cache folder)
     env.pop("XLA_FLAGS", None)
     if tree:
         env["PYTHONPATH"] = os.path.abspath(tree)
@@ -165,6 +173,7 @@ def compare_emitters(em, names, steps, runs, repeats, reps, tree=None):
 
 def run_command(args, cache_dir, out_dir, tree=None):
     env = dict(os.environ, LRMPC_CACHE_DIR=cache_dir)
+    env.pop("LRMPC_PROGRAM_STORE", None)  # only the command's own store (in its cache folder)
     if tree:
         env["PYTHONPATH"] = os.path.abspath(tree) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     stats = os.path.join(out_dir, "bench_compile_child.json")
@@ -212,11 +221,13 @@ def main():
             last = runs[-1][1]
             em.emit(f"command_{mode}", walls, controller=name, implementation="lrmpc cli", unit="s",
                     command="lrmpc " + " ".join(cmd), tree=args.tree or ".", programs=last["programs"],
-                    compile_s=float(np.median([s["compile_s"] for _, s in runs])), cache_hits=last["cache_hits"])
+                    compile_s=float(np.median([s["compile_s"] for _, s in runs])), cache_hits=last["cache_hits"],
+                    store_loaded=last.get("store_loaded"))
     for c in sims:
         vals = []
         for _ in range(repeats):
             env = dict(os.environ, LRMPC_CACHE_DIR="off")
+            env.pop("LRMPC_PROGRAM_STORE", None)  # only the command's own store (in its cache folder)
             if args.tree:
                 env["PYTHONPATH"] = os.path.abspath(args.tree)
             p = subprocess.run([sys.executable, "-c", FIRST_SIMULATE, c, str(steps)], capture_output=True, text=True,
@@ -226,6 +237,21 @@ def main():
             vals.append(json.loads(p.stdout.strip().splitlines()[-1]))
         em.emit("first_simulate", [v["first_simulate_s"] for v in vals], controller=c, implementation="jax", unit="s",
                 steps=steps, tree=args.tree or ".", import_s=float(np.median([v["import_s"] for v in vals])))
+        if args.tree:  # an older checkout may have no program store
+            continue
+        stored = []
+        for _ in range(repeats):  # a second process with the program store the first one filled
+            with tempfile.TemporaryDirectory() as store:
+                env = dict(os.environ, LRMPC_CACHE_DIR="off", LRMPC_PROGRAM_STORE=store)
+                for _fill in range(2):
+                    p = subprocess.run([sys.executable, "-c", FIRST_SIMULATE, c, str(steps)], capture_output=True,
+                                       text=True, timeout=900, env=env)
+                    if p.returncode:
+                        raise RuntimeError(p.stderr[-3000:])
+            stored.append(json.loads(p.stdout.strip().splitlines()[-1]))
+        em.emit("first_simulate_from_store", [v["first_simulate_s"] for v in stored], controller=c,
+                implementation="jax", unit="s", steps=steps, tree=".",
+                import_s=float(np.median([v["import_s"] for v in stored])))
 
 
 if __name__ == "__main__":

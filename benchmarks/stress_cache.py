@@ -36,6 +36,7 @@ COMMANDS = {
 
 def start(args, cache, out):
     env = dict(os.environ, LRMPC_CACHE_DIR=cache)
+    env.pop("LRMPC_PROGRAM_STORE", None)  # only the command's own store (in its cache folder)
     return subprocess.Popen([sys.executable, "-m", "lrmpc_jax.app.cli", *args, "--out", out], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 

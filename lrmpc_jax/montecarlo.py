@@ -107,9 +107,9 @@ def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fa
 
 
 _BATCH_STATIC = ("steps", "light", "fallback", "plant", "plant_max_steps")
-_run_batch_jit = jax.jit(_run_batch, static_argnames=_BATCH_STATIC)
+_run_batch_jit = program_store.jit(_run_batch, static_argnames=_BATCH_STATIC)
 #: the same program compiled with the fast-compiling emitters (``monte_carlo(fast_compile=True)``)
-_run_batch_jit_fast = jax.jit(_run_batch, static_argnames=_BATCH_STATIC, compiler_options=FAST_COMPILE)
+_run_batch_jit_fast = program_store.jit(_run_batch, static_argnames=_BATCH_STATIC, compiler_options=FAST_COMPILE)
 
 
 _REF_CACHE: dict = {}
@@ -311,7 +311,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
             th = jax.device_put(th, sh)
             ks = jax.device_put(ks, sh)
         run = _run_batch_jit_fast if fast_compile and at_top_level() else _run_batch_jit
-        res = program_store.call(run, _BATCH_STATIC, ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps=steps,
+        res = program_store.call(run, ctrl, x0, u_ref, y_ref, th, ks, noise_std, steps=steps,
                                  light=light, fallback=fallback, integral_gain=integral_gain, estimator=estimator,
                                  **plant_kw)
         return (res._replace(**drop) if drop else res), m

@@ -11,7 +11,9 @@ compiles, so results are bit-for-bit those of an uncached run.
 
 The library never turns it on by itself. The ``lrmpc`` command line does (in a
 ``programs/`` subfolder of its cache folder, see ``README.md``; ``LRMPC_CACHE_DIR=off``
-or ``LRMPC_PROGRAM_STORE=off`` turns it off); a script can call :func:`enable`.
+or ``LRMPC_PROGRAM_STORE=off`` turns it off); a script can call :func:`enable`, and
+``LRMPC_PROGRAM_STORE=<folder>`` in the environment turns it on in that folder for
+every process that imports ``lrmpc_jax``.
 
 The key. A call is stored only when everything that shapes its program can be written
 down stably across processes; otherwise it runs as a plain jitted call (counted in
@@ -19,8 +21,9 @@ down stably across processes; otherwise it runs as a plain jitted call (counted 
 
 * the versions of Python, jax, jaxlib, numpy and the JAX libraries used here, a hash of
   every source file of ``lrmpc_jax``, the backend and device, ``XLA_FLAGS``, JAX's
-  tracing configuration and this package's compiler options;
-* the jitted function (module, name);
+  tracing configuration at the call (what ``jax.jit``'s own cache is keyed by) and this
+  package's compiler options;
+* the jitted function (module, name) and its ``jax.jit`` options (made by :func:`jit`);
 * every pytree node type of the arguments with its static (auxiliary) data, and every
   static argument, written by :func:`describe`: numbers, strings, tuples, dicts,
   NumPy arrays (by content), dataclasses and named tuples field by field, functions by
@@ -30,7 +33,11 @@ down stably across processes; otherwise it runs as a plain jitted call (counted 
 * the shape, dtype and weak type of every array argument.
 
 Only calls at top level (outside every JAX transformation), in a single process on a
-single device, are stored. Files are written atomically (a reader never sees half a
+single device, are stored. What the key cannot see: ``lrmpc_jax``'s own module globals
+are pinned by its source hash, so a *monkeypatched* library function (a test injecting a
+failure, say) is invisible to it; turn the store off (:func:`disable`) around such code.
+
+Files are written atomically (a reader never sees half a
 file); a file that cannot be read is ignored and rewritten. Each file is a pickle: point
 the store only at a folder you trust, as for any cache of executables.
 """
@@ -52,7 +59,7 @@ import types
 import jax
 import numpy as np
 
-__all__ = ["enable", "disable", "folder", "call", "describe", "stats", "Uncacheable"]
+__all__ = ["enable", "disable", "folder", "jit", "call", "describe", "stats", "env_setting", "Uncacheable"]
 
 _FORMAT = 1
 _lock = threading.Lock()
@@ -65,6 +72,18 @@ _STATS = {"loaded": 0, "stored": 0, "reused": 0, "uncacheable": 0, "load_s": 0.0
 
 class Uncacheable(Exception):
     """An argument has no stable description (see :func:`describe`)."""
+
+
+_ENV = "LRMPC_PROGRAM_STORE"
+_OFF = ("off", "0", "none", "false", "no")
+
+
+def env_setting():
+    """``LRMPC_PROGRAM_STORE`` read: ``None`` (unset), ``"off"``, or a folder."""
+    v = os.environ.get(_ENV)
+    if v is None or not v.strip():
+        return None
+    return "off" if v.strip().lower() in _OFF else v
 
 
 def enable(path: str) -> str:
@@ -230,18 +249,26 @@ def _environment() -> str:
                 with open(path, "rb") as f:
                     h.update(f.read())
     dev = jax.devices()[0]
-    try:
-        import re
-
-        from jax._src import config as jax_config
-
-        trace = re.sub(r" at 0x[0-9a-f]+", "", repr(jax_config.trace_context()))
-    except Exception:  # pragma: no cover - a JAX without it
-        trace = "?"
     return ";".join([f"format={_FORMAT}", f"python={sys.version_info[:3]}", *versions, f"src={h.hexdigest()}",
                      f"device={dev.platform}/{getattr(dev, 'device_kind', '?')}/{dev.client.platform_version}",
-                     f"xla_flags={os.environ.get('XLA_FLAGS', '')}", f"options={compile_options.FAST_COMPILE}",
-                     f"trace={trace}"])
+                     f"xla_flags={os.environ.get('XLA_FLAGS', '')}", f"options={compile_options.FAST_COMPILE}"])
+
+
+def _trace_context():
+    """JAX's configuration that shapes tracing (x64, matmul precision, debug flags, ...): the
+    values jit's own cache is keyed by; read at every call (a script may change them)."""
+    try:
+        from jax._src import config as jax_config
+
+        return jax_config.trace_context()
+    except Exception:  # pragma: no cover - a JAX without it
+        return None
+
+
+def _describe_trace_context(ctx) -> str:
+    import re
+
+    return re.sub(r" at 0x[0-9a-f]+", "", repr(ctx))  # the (empty, at top level) axis environment object
 
 
 def _aval(x) -> tuple:
@@ -249,12 +276,13 @@ def _aval(x) -> tuple:
     return (tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False)))
 
 
-def _key(fn, args, dyn_kwargs, static_kwargs):
+def _key(fn, label, args, dyn_kwargs, static_kwargs):
     """(key, digest) of a call, or None when it cannot be stored."""
     leaves, treedef = jax.tree_util.tree_flatten((args, dyn_kwargs))
     avals = tuple(_aval(x) for x in leaves)
     static_items = tuple(sorted(static_kwargs.items()))
-    memo = (id(fn), treedef, avals, static_items)
+    ctx = _trace_context()
+    memo = (id(fn), treedef, avals, static_items, ctx)
     try:
         hit = _KEYS.get(memo)
     except TypeError:  # unhashable static data
@@ -263,7 +291,8 @@ def _key(fn, args, dyn_kwargs, static_kwargs):
     if hit is not None:
         return hit
     try:
-        text = "|".join([_environment(), f"fn:{_qualname(getattr(fn, '__wrapped__', fn))}",
+        text = "|".join([_environment(), f"trace={_describe_trace_context(ctx)}",
+                         f"fn:{label}",
                          _describe_tree(treedef, set()), repr(avals),
                          describe({k: v for k, v in static_items}, set())])
     except (Uncacheable, RecursionError):
@@ -364,11 +393,28 @@ def _storable() -> bool:
     return at_top_level() and jax.process_count() == 1 and jax.device_count() == 1
 
 
-def call(fn, static_names, *args, **kwargs):
-    """``fn(*args, **kwargs)`` for a ``jax.jit``-ed ``fn`` whose static arguments are the
-    keyword arguments named in ``static_names`` (positional arguments are all traced):
-    through the store when it is on and the call can be stored (see the module
-    docstring), else the plain call."""
+_JITTED: dict = {}  # id(jitted function) -> (its description, static argument names, the function)
+
+
+def jit(fun, *, static_argnames=(), **options):
+    """``jax.jit(fun, static_argnames=..., **options)``, registered with the store so that
+    :func:`call` can key its programs (the function and every jit option, e.g. its compiler
+    options, are part of the key). Static arguments must be passed by keyword."""
+    static_argnames = tuple(static_argnames)
+    f = jax.jit(fun, static_argnames=static_argnames, **options)
+    _JITTED[id(f)] = (f"{_qualname(fun)}{describe(dict(options, static_argnames=static_argnames))}",
+                      static_argnames, f)
+    return f
+
+
+def call(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` for a function made by :func:`jit` (its static arguments by
+    keyword, every positional argument traced): through the store when it is on and the call
+    can be stored (see the module docstring), else the plain call."""
+    entry = _JITTED.get(id(fn))
+    if entry is None or entry[2] is not fn or _state["folder"] is None:
+        return fn(*args, **kwargs)
+    label, static_names = entry[0], entry[1]
     static_kwargs = {k: v for k, v in kwargs.items() if k in static_names}
     dyn_kwargs = {k: v for k, v in kwargs.items() if k not in static_names}
     base = _state["folder"]
@@ -376,7 +422,7 @@ def call(fn, static_names, *args, **kwargs):
         return fn(*args, **dyn_kwargs, **static_kwargs)
     if not _storable():
         return fn(*args, **dyn_kwargs, **static_kwargs)
-    k = _key(fn, args, dyn_kwargs, static_kwargs)
+    k = _key(fn, label, args, dyn_kwargs, static_kwargs)
     if k is None:
         with _lock:
             _STATS["uncacheable"] += 1
@@ -426,3 +472,17 @@ def call(fn, static_names, *args, **kwargs):
             _STATS["errors"] += 1
     _MEMORY[digest] = compiled
     return compiled(*args, **dyn_kwargs)
+
+
+def _enable_from_env():
+    """``LRMPC_PROGRAM_STORE=<folder>`` in the environment turns the store on at import (for a
+    script, or every process a test session starts); unset or ``off``, it stays off."""
+    v = env_setting()
+    if v not in (None, "off"):
+        try:
+            enable(v)
+        except OSError as e:
+            print(f"lrmpc_jax: program store off ({v}: {e})", file=sys.stderr)
+
+
+_enable_from_env()

@@ -228,7 +228,7 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
         plant_kw.update(faults=(mf, af))
     light, light_traced = split_light(light)
     run = _simulate_jit if at_top_level() else _simulate_jit_nested
-    return program_store.call(run, _SIM_STATIC, ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref,
+    return program_store.call(run, ctrl, jnp.asarray(x0, jnp.float64), u_ref, y_ref,
                               jnp.asarray(theta_plant, jnp.float64), key, jnp.asarray(noise_std, jnp.float64),
                               jnp.asarray(integral_gain, jnp.float64), estimator, light_traced,
                               steps=int(steps), light=light, fallback=fallback, **plant_kw)
@@ -298,7 +298,7 @@ def _simulate(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, integral_gain
 _SIM_STATIC = ("steps", "light", "fallback", "plant", "plant_max_steps")
 #: ``simulate`` at top level: one closed loop, compiled with the fast-compiling emitters
 #: (lrmpc_jax.compile_options); ``_simulate_jit_nested`` inside a user's jit/vmap/grad
-_simulate_jit = jax.jit(_simulate, static_argnames=_SIM_STATIC, compiler_options=FAST_COMPILE)
+_simulate_jit = program_store.jit(_simulate, static_argnames=_SIM_STATIC, compiler_options=FAST_COMPILE)
 _simulate_jit_nested = jax.jit(_simulate, static_argnames=_SIM_STATIC)
 
 

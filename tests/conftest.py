@@ -1,5 +1,12 @@
 import os
 
+# No program store (lrmpc_jax.program_store) in the suite or the processes it starts: tests
+# monkeypatch library internals, which the store's key cannot see, and a cold process is what
+# the tests of compile counts expect. tests/test_program_store.py turns it on where it tests it.
+# (Sharing one store between the benchmark smoke runs was measured: 235 s against 215 s without;
+# their programs hardly overlap.)
+os.environ["LRMPC_PROGRAM_STORE"] = "off"
+
 # The suite is mostly XLA compiling (thousands of small programs): every program compiles
 # with XLA's faster-compiling CPU emitters (lrmpc_jax.compile_options; about half the compile
 # time, the same results to rounding). Subprocesses (command-line runs, benchmark smoke runs,

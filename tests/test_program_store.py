@@ -103,9 +103,12 @@ def test_key_separates_static_arguments_and_shapes(tmp_path):
         lj.simulate(c, prob.x0, 0.7, 25.0, steps=3, noise_std=0.0)  # another static argument
         lj.simulate(c, prob.x0, 0.7, 25.0, steps=2, noise_std=0.0, fallback="unconverged")
         lj.simulate(c, prob.x0, 0.7, 25.0, steps=2, noise_std=0.3)  # same program: traced number
+        lj.monte_carlo(c, jax.random.PRNGKey(0), n_runs=2, steps=2)
+        lj.monte_carlo(c, jax.random.PRNGKey(1), n_runs=2, steps=2)  # same program: traced draws
+        lj.monte_carlo(c, jax.random.PRNGKey(0), n_runs=2, steps=2, fast_compile=True)  # other compiler options
     finally:
         ps.disable()
-    assert len(list(tmp_path.glob("*.program"))) == 3
+    assert len(list(tmp_path.glob("*.program"))) == 5
 
 
 def _closure(k):

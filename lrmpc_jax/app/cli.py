@@ -374,9 +374,9 @@ def _enable_compilation_cache():
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     except Exception:  # an older/newer JAX without these options: run uncached
         return None
-    if os.environ.get("LRMPC_PROGRAM_STORE", "").strip().lower() not in _CACHE_OFF:
-        from .. import program_store  # compiled programs themselves: a rerun skips tracing and lowering too
+    from .. import program_store  # compiled programs themselves: a rerun skips tracing and lowering too
 
+    if program_store.env_setting() is None:  # "off": no store; a folder: already on there (at import)
         try:
             program_store.enable(os.path.join(path, "programs"))
         except OSError as e:

@@ -158,7 +158,7 @@ class Controller(abc.ABC):
         if u_prev is not None and _checks.is_concrete(u_prev):
             _checks.check_array("u_prev", u_prev, () if prob.model.nu == 1 else (prob.model.nu,))
         run = _jit_solve if at_top_level() else _jit_solve_nested
-        return program_store.call(run, (), self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm, _f64(u_prev))
+        return program_store.call(run, self, _f64(x), _f64(u_ref), _f64(y_ref), _f64(w), warm, _f64(u_prev))
 
     def _common(self, u, value, converged, status, fallback, iterations):
         """The six common fields as a dict (type-normalised)."""
@@ -187,7 +187,7 @@ def _solve(ctrl, x, u_ref, y_ref, w, warm, u_prev):
 
 
 #: ``ctrl.solve`` at top level: compiled with the fast-compiling emitters (lrmpc_jax.compile_options)
-_jit_solve = jax.jit(_solve, compiler_options=FAST_COMPILE)
+_jit_solve = program_store.jit(_solve, compiler_options=FAST_COMPILE)
 #: ``ctrl.solve`` inside a user's jit/vmap/grad (a nested jit may not carry compiler options)
 _jit_solve_nested = jax.jit(_solve)
 
