@@ -11,7 +11,8 @@ lowering, persistent-cache hits). Then the first
 ``simulate`` of each controller in a fresh process without any cache (compile +
 one day of 144 samples), and the same in a second process whose program store
 (:mod:`lrmpc_jax.program_store`) the first one filled. One JSON line per measurement
-(median over repeats).
+(median over repeats). Last, the per-call time of ``ctrl.solve`` with the program
+store on against off (ratio per round, alternating in one process).
 
 ``--emitters``: instead, XLA's two CPU code generators side by side
 (:mod:`lrmpc_jax.compile_options`): for each controller, in fresh processes, once
@@ -64,6 +65,34 @@ import json
 print(json.dumps({"import_s": t1 - t0, "first_simulate_s": t2 - t1}))
 """
 
+
+#: per-call time of ``ctrl.solve`` with the program store off (jax.jit's dispatch) and on (a
+#: stored executable, behind the store's key lookup), alternating, in one process
+STORE_OVERHEAD = """
+import json, sys, tempfile, time
+import numpy as np, jax, lrmpc_jax as lj
+from lrmpc_jax import program_store
+prob = lj.paper_problem()
+names, calls, rounds = sys.argv[1].split(","), int(sys.argv[2]), int(sys.argv[3])
+store = tempfile.mkdtemp()
+out = {}
+for name in names:
+    c = getattr(lj, name)(prob)
+    x, u, y = np.asarray(prob.x0), np.full(prob.Np, 0.7), np.full(prob.Np, 25.0)
+    med = {"off": [], "on": []}
+    for _ in range(rounds):
+        for mode in ("off", "on"):
+            program_store.enable(store) if mode == "on" else program_store.disable()
+            jax.block_until_ready(c.solve(x, u, y))
+            ts = []
+            for _ in range(calls):
+                t = time.perf_counter()
+                jax.block_until_ready(c.solve(x, u, y))
+                ts.append(time.perf_counter() - t)
+            med[mode].append(float(np.median(ts)))
+    out[name] = med
+print(json.dumps(out))
+"""
 
 #: the child process: counts compiles itself (so that it also measures an older checkout, ``--tree``)
 CHILD = """
@@ -223,6 +252,17 @@ def main():
                     command="lrmpc " + " ".join(cmd), tree=args.tree or ".", programs=last["programs"],
                     compile_s=float(np.median([s["compile_s"] for _, s in runs])), cache_hits=last["cache_hits"],
                     store_loaded=last.get("store_loaded"))
+    if not args.tree:
+        calls, rounds = (50, 2) if args.smoke else (400, 5)
+        p = subprocess.run([sys.executable, "-c", STORE_OVERHEAD, ",".join(sims), str(calls), str(rounds)],
+                           capture_output=True, text=True, timeout=900,
+                           env={k: v for k, v in os.environ.items() if k != "LRMPC_PROGRAM_STORE"})
+        if p.returncode:
+            raise RuntimeError(p.stderr[-3000:])
+        for c, med in json.loads(p.stdout.strip().splitlines()[-1]).items():
+            em.emit("solve_per_call_store_on_over_off", [a / b for a, b in zip(med["on"], med["off"])], controller=c,
+                    implementation="jax", unit="ratio", calls=calls, rounds=rounds,
+                    off_median_s=float(np.median(med["off"])), on_median_s=float(np.median(med["on"])))
     for c in sims:
         vals = []
         for _ in range(repeats):

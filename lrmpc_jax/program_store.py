@@ -271,14 +271,25 @@ def _describe_trace_context(ctx) -> str:
     return re.sub(r" at 0x[0-9a-f]+", "", repr(ctx))  # the (empty, at top level) axis environment object
 
 
+_PY_SCALARS = (bool, int, float, complex)
+
+
 def _aval(x) -> tuple:
+    """(shape, dtype, weak type) of an argument leaf, as ``jax.jit`` sees it (fast paths for
+    the common leaves: this runs at every call)."""
+    t = type(x)
+    if t is np.ndarray:
+        return (x.shape, x.dtype, False)  # the dtype object: hashing it is cheap, str() is not
+    if t in _PY_SCALARS:
+        return ((), t.__name__, True)  # a Python scalar is weakly typed under jit
+    if isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer):
+        return (x.shape, x.dtype, x.weak_type)
     a = jax.typeof(x)
-    return (tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False)))
+    return (tuple(a.shape), a.dtype, bool(getattr(a, "weak_type", False)))
 
 
-def _key(fn, label, args, dyn_kwargs, static_kwargs):
+def _key(fn, label, leaves, treedef, static_kwargs):
     """(key, digest) of a call, or None when it cannot be stored."""
-    leaves, treedef = jax.tree_util.tree_flatten((args, dyn_kwargs))
     avals = tuple(_aval(x) for x in leaves)
     static_items = tuple(sorted(static_kwargs.items()))
     ctx = _trace_context()
@@ -387,10 +398,15 @@ def _fresh_compile():
             compiler._cache_read = original
 
 
+_ONE_DEVICE: list = []
+
+
 def _storable() -> bool:
     from .compile_options import at_top_level
 
-    return at_top_level() and jax.process_count() == 1 and jax.device_count() == 1
+    if not _ONE_DEVICE:  # fixed once the backend is up
+        _ONE_DEVICE.append(jax.process_count() == 1 and jax.device_count() == 1)
+    return _ONE_DEVICE[0] and at_top_level()
 
 
 _JITTED: dict = {}  # id(jitted function) -> (its description, static argument names, the function)
@@ -422,13 +438,13 @@ def call(fn, *args, **kwargs):
         return fn(*args, **dyn_kwargs, **static_kwargs)
     if not _storable():
         return fn(*args, **dyn_kwargs, **static_kwargs)
-    k = _key(fn, label, args, dyn_kwargs, static_kwargs)
+    leaves, in_tree = jax.tree_util.tree_flatten((args, dyn_kwargs))
+    k = _key(fn, label, leaves, in_tree, static_kwargs)
     if k is None:
         with _lock:
             _STATS["uncacheable"] += 1
         return fn(*args, **dyn_kwargs, **static_kwargs)
     text, digest = k
-    in_tree = jax.tree_util.tree_structure((args, dyn_kwargs))
     compiled = _MEMORY.get(digest)
     if compiled is not None:
         if compiled.in_tree != in_tree:  # equal descriptions, unequal static objects (two equal closures)
