@@ -38,7 +38,9 @@ are pinned by its source hash, so a *monkeypatched* library function (a test inj
 failure, say) is invisible to it; turn the store off (:func:`disable`) around such code.
 
 Files are written atomically (a reader never sees half a
-file); a file that cannot be read is ignored and rewritten. Each file is a pickle: point
+file); a file that cannot be read, or whose first call fails, is deleted and the call
+compiles again (and rewrites it). The folder is kept under ``LRMPC_PROGRAM_STORE_MAX_MB``
+(default 2048) by deleting the least recently used programs. Each file is a pickle: point
 the store only at a folder you trust, as for any cache of executables.
 """
 
@@ -401,6 +403,33 @@ def _fresh_compile():
 _ONE_DEVICE: list = []
 
 
+#: the store's size limit in MB (``LRMPC_PROGRAM_STORE_MAX_MB``, default 2048): past it, the least
+#: recently used programs are deleted (a program is 0.5-2 MB; ``lrmpc reproduce`` stores 9)
+def max_bytes() -> int:
+    try:
+        mb = float(os.environ.get("LRMPC_PROGRAM_STORE_MAX_MB", "2048"))
+    except ValueError:
+        mb = 2048.0
+    return int(mb * 2**20)
+
+
+def _prune(base):
+    """Delete the least recently used ``*.program`` files while the folder is over :func:`max_bytes`."""
+    files = []
+    for name in os.listdir(base):
+        if name.endswith(".program"):
+            with contextlib.suppress(OSError):
+                st = os.stat(os.path.join(base, name))
+                files.append((st.st_mtime, st.st_size, name))
+    total, limit = sum(f[1] for f in files), max_bytes()
+    for _, size, name in sorted(files):
+        if total <= limit:
+            break
+        with contextlib.suppress(OSError):
+            os.remove(os.path.join(base, name))
+            total -= size
+
+
 def _storable() -> bool:
     from .compile_options import at_top_level
 
@@ -462,11 +491,22 @@ def call(fn, *args, **kwargs):
             with _lock:
                 _STATS["errors"] += 1
         if compiled is not None:
-            with _lock:
-                _STATS["loaded"] += 1
-                _STATS["load_s"] += time.perf_counter() - t0
-            _MEMORY[digest] = compiled
-            return compiled(*args, **dyn_kwargs)
+            try:  # the first call runs to completion here: a broken file fails now, not later in the user's code
+                out = jax.block_until_ready(compiled(*args, **dyn_kwargs))
+            except Exception:
+                out = None
+                with _lock:
+                    _STATS["errors"] += 1
+                with contextlib.suppress(OSError):
+                    os.remove(path)
+            if out is not None:
+                with _lock:
+                    _STATS["loaded"] += 1
+                    _STATS["load_s"] += time.perf_counter() - t0
+                with contextlib.suppress(OSError):
+                    os.utime(path)  # recently used: kept by the pruning
+                _MEMORY[digest] = compiled
+                return out
     hits = _persistent_hits()
     with _fresh_compile():
         compiled = fn.lower(*args, **dyn_kwargs, **static_kwargs).compile()
@@ -480,6 +520,7 @@ def call(fn, *args, **kwargs):
     t0 = time.perf_counter()
     try:
         _store(path, text, compiled)
+        _prune(base)
         with _lock:
             _STATS["stored"] += 1
             _STATS["store_s"] += time.perf_counter() - t0

@@ -167,3 +167,50 @@ def test_uncacheable_static_data_runs_plain(tmp_path):
         ps.disable()
     assert not list(tmp_path.glob("*.program"))
     assert np.all(np.isfinite(np.asarray(u)))
+
+
+def test_a_stored_program_that_fails_its_first_call_is_replaced(tmp_path):
+    """A file that loads but whose executable does not fit the call (here: the closed loop of
+    2 samples filed under the key of the 3-sample one) fails on its first call inside the store,
+    which deletes it, compiles the call and rewrites the file; the caller gets the right numbers."""
+    import pickle
+
+    prob = lj.paper_problem()
+    c = lj.NMPC(prob)
+
+    def run(steps):
+        return np.asarray(lj.simulate(c, prob.x0, 0.7, 25.0, steps=steps, noise_std=0.0).u)
+
+    ref3 = run(3)
+    ps.enable(str(tmp_path))
+    run(2)
+    (f2,) = tmp_path.glob("*.program")
+    run(3)
+    (f3,) = set(tmp_path.glob("*.program")) - {f2}
+    fmt, text3, _, _ = pickle.loads(f3.read_bytes())
+    _, _, blob2, skel2 = pickle.loads(f2.read_bytes())
+    f3.write_bytes(pickle.dumps((fmt, text3, blob2, skel2)))
+    ps._MEMORY.clear()
+    before = ps.stats()
+    np.testing.assert_array_equal(run(3), ref3)
+    after = ps.stats()
+    assert after["errors"] == before["errors"] + 1 and after["stored"] == before["stored"] + 1
+    assert pickle.loads(f3.read_bytes())[2] != blob2  # rewritten with the right program
+
+
+def test_pruning_keeps_the_folder_under_its_limit(tmp_path, monkeypatch):
+    prob = lj.paper_problem()
+    c = lj.NMPC(prob)
+    ps.enable(str(tmp_path))
+    for steps in (2, 3):
+        lj.simulate(c, prob.x0, 0.7, 25.0, steps=steps, noise_std=0.0)
+    sizes = sorted(f.stat().st_size for f in tmp_path.glob("*.program"))
+    assert len(sizes) == 2
+    monkeypatch.setenv("LRMPC_PROGRAM_STORE_MAX_MB", str(1.5 * sizes[-1] / 2**20))  # room for one program
+    lj.simulate(c, prob.x0, 0.7, 25.0, steps=4, noise_std=0.0)
+    left = list(tmp_path.glob("*.program"))
+    assert len(left) == 1  # the newest (4 samples) is kept, the two older ones deleted
+    ps._MEMORY.clear()
+    before = ps.stats()["loaded"]
+    lj.simulate(c, prob.x0, 0.7, 25.0, steps=4, noise_std=0.0)
+    assert ps.stats()["loaded"] == before + 1
