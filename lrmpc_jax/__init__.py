@@ -18,7 +18,7 @@ _jax.config.update("jax_enable_x64", True)
 __version__ = "0.2.0"
 
 from . import _results as RESULTS
-from . import compile_options, distributed, study
+from . import compile_options, distributed, program_store, study
 from .cases.droop import (
     CASE1_D_REF,
     DROOP,
@@ -50,7 +50,8 @@ from .solvers.rrls import RRLSSolution, rrls, rrls_lower_level
 from .tuning import TuneResult, closed_loop_objective, tune
 
 __all__ = [
-    "ActuatorFaults", "FaultFlags", "MeasurementFaults", "PLANT_MESSAGES", "compile_options", "distributed", "study",
+    "ActuatorFaults", "FaultFlags", "MeasurementFaults", "PLANT_MESSAGES", "compile_options", "distributed",
+    "program_store", "study",
     "CASE1_D_REF", "DROOP", "EKF", "EKFState", "GoldenResult", "LRMPC", "LRMPCSolution", "Model",
     "MonteCarloResult", "NMPC", "NMPCSolution", "Controller", "Problem", "QPSolution", "RESULTS", "RNMPC",
     "RNMPCSolution", "RRLSSolution", "TuneResult", "Trajectory", "case1_references", "case2_references",
