@@ -171,6 +171,10 @@ def describe(obj, seen=None) -> str:
     if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)) and type(obj) in (
             bool, int, float, complex, str, bytes):
         return f"{type(obj).__name__}:{obj!r}"
+    if obj is Ellipsis or obj is NotImplemented:
+        return repr(obj)
+    if type(obj) is slice:
+        return f"slice({describe(obj.start, seen)},{describe(obj.stop, seen)},{describe(obj.step, seen)})"
     if isinstance(obj, enum.Enum):
         return f"enum:{_qualname(type(obj))}.{obj.name}"
     if isinstance(obj, np.dtype):

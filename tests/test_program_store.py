@@ -135,6 +135,7 @@ def test_describe_is_by_value():
     assert d(np.arange(3.0)) == d(np.arange(3.0)) != d(np.arange(3.0) + 1)
     assert d((1, 2.0, "a")) != d((1, 2, "a"))  # 2.0 and 2 are different static data
     assert d({"a": 1, "b": 2}) == d({"b": 2, "a": 1})
+    assert d((Ellipsis, slice(1, 3))) != d((Ellipsis, slice(1, 4)))
     assert d(functools.partial(_reads_global, 1.0)) != d(functools.partial(_reads_global, 2.0))
     assert d(lj.DayNightLight()) != d(lj.DayNightLight(amplitude=100.0))
     assert "jax.numpy" in d(jnp.sin) or "jax" in d(jnp.sin)
