@@ -168,8 +168,7 @@ def describe(obj, seen=None) -> str:
     :class:`Uncacheable` (see the module docstring for what is described and how)."""
     if seen is None:
         seen = set()
-    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)) and type(obj) in (
-            bool, int, float, complex, str, bytes):
+    if obj is None or type(obj) in (bool, int, float, complex, str, bytes):  # exact types: IntEnum etc. below
         return f"{type(obj).__name__}:{obj!r}"
     if obj is Ellipsis or obj is NotImplemented:
         return repr(obj)
@@ -461,16 +460,12 @@ def call(fn, *args, **kwargs):
     keyword, every positional argument traced): through the store when it is on and the call
     can be stored (see the module docstring), else the plain call."""
     entry = _JITTED.get(id(fn))
-    if entry is None or entry[2] is not fn or _state["folder"] is None:
+    base = _state["folder"]
+    if entry is None or entry[2] is not fn or base is None or not _storable():
         return fn(*args, **kwargs)
     label, static_names = entry[0], entry[1]
     static_kwargs = {k: v for k, v in kwargs.items() if k in static_names}
     dyn_kwargs = {k: v for k, v in kwargs.items() if k not in static_names}
-    base = _state["folder"]
-    if base is None:
-        return fn(*args, **dyn_kwargs, **static_kwargs)
-    if not _storable():
-        return fn(*args, **dyn_kwargs, **static_kwargs)
     leaves, in_tree = jax.tree_util.tree_flatten((args, dyn_kwargs))
     k = _key(fn, label, leaves, in_tree, static_kwargs)
     if k is None:
