@@ -6,7 +6,7 @@ here (the hard-case LRMPC QP in particular) needs float64.
 
 Layout: the generic library (``model``, ``problem``, ``integrate``,
 ``sensitivity``, ``solvers``, ``controllers``, ``simulate``, ``montecarlo``,
-``estimate``, ``tuning``), the paper's case study (``cases.droop``) and the
+``batch``, ``estimate``, ``tuning``), the paper's case study (``cases.droop``) and the
 application layer (``app``: the ``lrmpc`` command line, the reproduction, the
 benchmark suite).
 """
@@ -19,6 +19,7 @@ __version__ = "0.2.0"
 
 from . import _results as RESULTS
 from . import compile_options, distributed, program_store, study
+from .batch import simulate_batch
 from .cases.droop import (
     CASE1_D_REF,
     DROOP,
@@ -57,6 +58,6 @@ __all__ = [
     "RNMPCSolution", "RRLSSolution", "TuneResult", "Trajectory", "case1_references", "case2_references",
     "closed_loop_objective", "DayNightLight", "day_night_light", "draw_parameters", "droop_rhs", "equilibrium",
     "golden_section", "growth_extremes", "linearize", "make_problem", "monte_carlo", "paper_problem",
-    "predict", "rk4_step", "rrls", "rrls_lower_level", "simulate", "solve_box_qp", "step_sample",
+    "predict", "rk4_step", "rrls", "rrls_lower_level", "simulate", "simulate_batch", "solve_box_qp", "step_sample",
     "summarize", "theta_mirror", "theta_real", "tune",
 ]

@@ -234,16 +234,17 @@ def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Opt
                               steps=int(steps), light=light, fallback=fallback, **plant_kw)
 
 
-def split_light(light):
+def split_light(light, as_numpy=False):
     """``(static, traced)``: a plain function ``t -> I`` is a static argument of the jitted loop
     (each distinct function compiles its own); a pytree profile with numeric leaves (e.g.
-    :class:`lrmpc_jax.DayNightLight`) is traced, its leaves as float64 arrays, so profiles
-    that differ only in their numbers share one program."""
+    :class:`lrmpc_jax.DayNightLight`) is traced, its leaves as float64 arrays (NumPy ones with
+    ``as_numpy``), so profiles that differ only in their numbers share one program."""
     if light is None:
         return None, None
     leaves = jax.tree_util.tree_leaves(light)
     if leaves and all(isinstance(a, (int, float, np.ndarray, np.generic, jax.Array)) for a in leaves):
-        return None, jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), light)
+        conv = (lambda a: np.asarray(a, np.float64)) if as_numpy else (lambda a: jnp.asarray(a, jnp.float64))
+        return None, jax.tree_util.tree_map(conv, light)
     return light, None
 
 

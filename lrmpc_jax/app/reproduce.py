@@ -67,6 +67,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     from tqdm.auto import tqdm
 
     import lrmpc_jax as lj
+    from lrmpc_jax.montecarlo import noise_keys
 
     os.makedirs(out, exist_ok=True)
     prob = lj.paper_problem()
@@ -84,19 +85,41 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                             "case1_D_ref": [list(p) for p in lj.CASE1_D_REF],
                             "controllers": list(ctrls), "machine": machine_info()}}
     summary["settings"]["integral_gain_beyond_paper"] = INTEGRAL_GAIN
-    tasks = ["scenario 1: setpoint tracking", "scenario 2: computation time", "scenario 3: Monte-Carlo",
-             "scenario 4: light disturbance", "beyond the paper: integral action", "figures"]
+    tasks = ["closed loops: scenarios 1, 3, 4, integral action", "scenario 2: computation time", "figures"]
     bar = tqdm(total=len(tasks) * len(ctrls), disable=not progress, desc="reproduce", unit="run")
     t_start = time.perf_counter()
 
-    # ---------------- scenario 1
+    # ---------------- every closed loop of a controller in ONE batch (lj.simulate_batch: one compiled
+    # program per controller): scenario 1, scenario 4 on theta_real and theta_nom, the integral-action
+    # reruns of both, then the Monte-Carlo's drawn plants (scenario 3, paired draws: the same key for
+    # every controller)
     bar.set_description(tasks[0])
-    s1 = {}
+    _, D_e = lj.equilibrium(prob, 25.0)
+    k1, k4, k3 = jax.random.fold_in(key, 11), jax.random.fold_in(key, 44), jax.random.fold_in(key, 33)
+    case1 = dict(u_ref=np.asarray(ref.u_ref), y_ref=np.asarray(ref.y_ref), noise_std=0.1)
+    light = dict(u_ref=D_e, y_ref=25.0, light=lj.day_night_light, noise_std=0.1)
+    singles = {"s1": dict(case1, theta_plant=theta_real, key=k1, light=CONSTANT_LIGHT),
+               "s4_real": dict(light, theta_plant=theta_real, key=k4),
+               "s4_nom": dict(light, theta_plant=prob.theta_nom, key=k4),
+               "i1": dict(case1, theta_plant=theta_real, key=k1, light=CONSTANT_LIGHT, integral_gain=INTEGRAL_GAIN),
+               "i4": dict(light, theta_plant=theta_real, key=k4, integral_gain=INTEGRAL_GAIN)}
+    draws = [dict(case1, theta_plant=th, key=kk, light=CONSTANT_LIGHT)
+             for th, kk in zip(np.asarray(lj.draw_parameters(prob, k3, runs, 0.3)), np.asarray(noise_keys(k3, runs)),
+                               strict=True)]
+    loops, mc = {}, {}
     for name, c in ctrls.items():
-        tr = lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=steps, theta_plant=theta_real,
-                         key=jax.random.fold_in(key, 11), noise_std=0.1, light=CONSTANT_LIGHT)
-        s1[name] = jax.device_get(tr)
+        t0 = time.perf_counter()
+        res = lj.simulate_batch(c, list(singles.values()) + draws, steps=steps,
+                                fast_compile=quick)  # 15 runs: compiling dominates (lrmpc_jax.compile_options)
+        res = jax.device_get(jax.block_until_ready(res))
+        dt = time.perf_counter() - t0
+        loops[name] = {label: jax.tree_util.tree_map(lambda a, i=i: a[i], lj.Trajectory(
+            *(getattr(res, f) for f in lj.Trajectory._fields))) for i, label in enumerate(singles)}
+        mc[name] = (jax.tree_util.tree_map(lambda a: a[len(singles):], res), dt)
         bar.update()
+
+    # ---------------- scenario 1
+    s1 = {n: v["s1"] for n, v in loops.items()}
     summary["scenario1"] = {n: {"mean_abs_error": float(np.mean(np.abs(t.error))),
                                 "mean_error": float(np.mean(t.error)),
                                 "rms_error": float(np.sqrt(np.mean(t.error ** 2))),
@@ -123,20 +146,10 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                                              "paper mean [s]", "paper max [s]", "paper mean / ours"], rows3)
 
     # ---------------- scenario 3 (Table IV): Monte-Carlo, paired draws
-    bar.set_description(tasks[2])
-    mc = {}
-    for name, c in ctrls.items():
-        t0 = time.perf_counter()
-        r = lj.monte_carlo(c, jax.random.fold_in(key, 33), n_runs=runs, spread=0.3, steps=steps,
-                           u_ref=ref.u_ref, y_ref=ref.y_ref, noise_std=0.1,
-                           fast_compile=quick)  # 10 runs: compiling dominates (lrmpc_jax.compile_options)
-        jax.block_until_ready(r)
-        mc[name] = (jax.device_get(r), time.perf_counter() - t0)
-        bar.update()
     rows4, s3 = [], {}
     for name, (r, dt) in mc.items():
         s = lj.summarize(r)
-        s["wall_time_s_incl_compile"] = dt
+        s["wall_time_s_incl_compile"] = dt  # the controller's whole batch (these runs and the 5 scenarios)
         s3[name] = s
         p = PAPER_TABLE4.get(name, (np.nan, np.nan))
         rows4.append([name, s["mean_of_mean_error"], s["std_of_mean_error"], p[0], p[1], s["failed_solves"],
@@ -150,25 +163,18 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
         for n, s in s3.items()) + "."
 
     # ---------------- scenario 4: day/night light on the plant, model at I_opt, X_ref = 25
-    bar.set_description(tasks[3])
-    _, D_e = lj.equilibrium(prob, 25.0)
     s4, s4_tr = {}, {}
-    for name, c in ctrls.items():
+    for name in ctrls:
         res = {}
-        for label, th in (("theta_real", theta_real), ("theta_nom", prob.theta_nom)):
-            tr = lj.simulate(c, prob.x0, D_e, 25.0, steps=steps, theta_plant=th, light=lj.day_night_light,
-                             key=jax.random.fold_in(key, 44), noise_std=0.1)
-            tr = jax.device_get(tr)
+        for label, tr in (("theta_real", loops[name]["s4_real"]), ("theta_nom", loops[name]["s4_nom"])):
             e = np.asarray(tr.error)
             half = steps // 2
             res[label] = {"mean_abs_error_day": float(np.mean(np.abs(e))),
                           "steady_error_second_half": float(np.mean(np.abs(e[half:]))),
                           "mean_abs_error_first_half": float(np.mean(np.abs(e[:half]))),
                           "failed_solves": int(np.sum(~np.asarray(tr.info.converged)))}
-            if label == "theta_real":
-                s4_tr[name] = tr
         s4[name] = res
-        bar.update()
+        s4_tr[name] = loops[name]["s4_real"]
     summary["scenario4_light"] = s4
     rows_l = [[n, s4[n]["theta_real"]["mean_abs_error_day"], s4[n]["theta_real"]["steady_error_second_half"],
                s4[n]["theta_nom"]["mean_abs_error_day"], str(PAPER_LIGHT.get(n, ""))] for n in ctrls]
@@ -177,16 +183,9 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                                                  "paper steady error"], rows_l)
 
     # ---------------- beyond the paper (its section 7): offset-free integral action on scenarios 1 and 4
-    # (integral_gain is a traced argument: these runs reuse the compiled closed loops above)
-    bar.set_description(tasks[4])
     s5, s5_tr, rows_i = {}, {}, []
-    for name, c in ctrls.items():
-        tr1 = jax.device_get(lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=steps, theta_plant=theta_real,
-                                         key=jax.random.fold_in(key, 11), noise_std=0.1, light=CONSTANT_LIGHT,
-                                         integral_gain=INTEGRAL_GAIN))
-        tr4 = jax.device_get(lj.simulate(c, prob.x0, D_e, 25.0, steps=steps, theta_plant=theta_real,
-                                         light=lj.day_night_light, key=jax.random.fold_in(key, 44), noise_std=0.1,
-                                         integral_gain=INTEGRAL_GAIN))
+    for name in ctrls:
+        tr1, tr4 = loops[name]["i1"], loops[name]["i4"]
         s5_tr[name] = tr4
         e1, e4 = np.asarray(tr1.error), np.asarray(tr4.error)
         half = steps // 2
@@ -201,7 +200,6 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
         rows_i.append([name, v["scenario1_mean_abs_error_without"], v["scenario1_mean_abs_error"],
                        v["light_mean_abs_error_second_half_without"], v["light_mean_abs_error_second_half"],
                        v["failed_solves"]])
-        bar.update()
     summary["beyond_paper_integral_action"] = s5
     ti = write_table(out, "offset_free_integral_action",
                       ["controller", "scenario 1 mean |e|", f"scenario 1, K_I = {INTEGRAL_GAIN:g}",
@@ -209,7 +207,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                       rows_i)
 
     # ---------------- figures
-    bar.set_description(tasks[5])
+    bar.set_description(tasks[2])
     colors = {"NMPC": "tab:red", "RNMPC": "tab:green", "LRMPC": "tab:blue"}
     t = np.asarray(s1["NMPC"].t)
     figs = {}
