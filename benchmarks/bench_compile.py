@@ -23,6 +23,10 @@ one closed loop (``simulate_core`` under ``jit``), of a Monte-Carlo batch
 difference of the trajectories between the two (rounding). One JSON line per
 measurement and mode, and the ratios fast/default.
 
+``--baseline TREE``: run the commands of TREE (e.g. a worktree of an older commit) and of this
+checkout (or ``--tree``) alternately, round by round, and add the ratios now / baseline per round:
+timings on a shared machine drift within minutes, so only side-by-side runs compare.
+
 ``--smoke``: one small Monte-Carlo command, the first NMPC simulate of 3 samples and
 the ``--emitters`` comparison of the NMPC (3 samples, 2 runs).
 """
@@ -222,6 +226,9 @@ def main():
     ap.add_argument("--commands", default=None, help=f"comma list from {', '.join(COMMANDS)} (default: all)")
     ap.add_argument("--tree", default=None,
                     help="run the commands of another checkout of the project (e.g. an older commit's worktree)")
+    ap.add_argument("--baseline", default=None,
+                    help="another checkout run alternately with this one (or --tree), round by round: both rows and "
+                         "the ratios now/baseline (this shared machine drifts within minutes: compare side by side)")
     ap.add_argument("--emitters", action="store_true",
                     help="compare XLA's default and fast-compiling CPU emitters (compile and run time) instead")
     ap.add_argument("--controllers", default="NMPC,LRMPC,RNMPC", help="with --emitters (default: all three)")
@@ -239,19 +246,29 @@ def main():
         names = args.commands.split(",") if args.commands else list(COMMANDS)
         commands = {n: COMMANDS[n] for n in names}
         repeats, sims, steps = args.repeats, ["NMPC", "LRMPC", "RNMPC"], 144
+    trees = [args.baseline, args.tree] if args.baseline else [args.tree]
     for name, cmd in commands.items():
-        rows = {"cold": [], "warm": []}
+        rows = {(t, mode): [] for t in trees for mode in ("cold", "warm")}
         for _ in range(repeats):
-            with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
-                for mode in ("cold", "warm"):
-                    rows[mode].append(run_command(cmd, cache, out, args.tree))
-        for mode, runs in rows.items():
+            for t in trees:  # alternating: baseline, then this checkout, every round
+                with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
+                    for mode in ("cold", "warm"):
+                        rows[(t, mode)].append(run_command(cmd, cache, out, t))
+        for (t, mode), runs in rows.items():
             walls = [w for w, _ in runs]
             last = runs[-1][1]
             em.emit(f"command_{mode}", walls, controller=name, implementation="lrmpc cli", unit="s",
-                    command="lrmpc " + " ".join(cmd), tree=args.tree or ".", programs=last["programs"],
+                    command="lrmpc " + " ".join(cmd), tree=t or ".", programs=last["programs"],
                     compile_s=float(np.median([s["compile_s"] for _, s in runs])), cache_hits=last["cache_hits"],
-                    store_loaded=last.get("store_loaded"))
+                    store_loaded=last.get("store_loaded"), baseline=bool(args.baseline) and t == args.baseline)
+        if args.baseline:
+            for mode in ("cold", "warm"):
+                new_w = [w for w, _ in rows[(args.tree, mode)]]
+                old_w = [w for w, _ in rows[(args.baseline, mode)]]
+                em.emit(f"command_{mode}_ratio_over_baseline", [a / b for a, b in zip(new_w, old_w, strict=True)],
+                        controller=name, implementation="lrmpc cli", unit="ratio", command="lrmpc " + " ".join(cmd),
+                        tree=args.tree or ".", baseline_tree=args.baseline,
+                        median_s=float(np.median(new_w)), baseline_median_s=float(np.median(old_w)))
     if not args.tree:
         calls, rounds = (50, 2) if args.smoke else (400, 5)
         p = subprocess.run([sys.executable, "-c", STORE_OVERHEAD, ",".join(sims), str(calls), str(rounds)],
