@@ -14,9 +14,11 @@ one vmapped closed loop: one program per controller, horizon and number of runs,
 whatever the scenarios are. ``lrmpc reproduce`` runs each controller's scenarios 1, 3
 (the Monte-Carlo), 4 and the integral-action reruns this way.
 
-The numbers are those of :func:`~lrmpc_jax.simulate.simulate` run by run to rounding
-(a batched program orders a few sums differently: about 1e-14 on the paper's problem;
-the tests compare them at 1e-10).
+The numbers are those of :func:`~lrmpc_jax.simulate.simulate` run by run, and of
+:func:`~lrmpc_jax.monte_carlo` on the same draws, to rounding: a batched program, and a
+batch of another size, orders a few sums differently (about 1e-14 in the states on the
+paper's problem, often exactly equal; the RNMPC's min-max iterations can carry it to
+~1e-10 in Monte-Carlo statistics). The tests compare them at 1e-10.
 """
 
 from __future__ import annotations
