@@ -41,7 +41,7 @@ from .estimate import EKF, EKFState
 from .faults import ActuatorFaults, FaultFlags, MeasurementFaults
 from .integrate import predict, rk4_step, step_sample
 from .model import Model
-from .montecarlo import MonteCarloResult, draw_parameters, monte_carlo, summarize
+from .montecarlo import MonteCarloResult, draw_parameters, monte_carlo, noise_keys, summarize
 from .problem import Problem, growth_extremes, make_problem
 from .sensitivity import linearize
 from .simulate import PLANT_MESSAGES, Trajectory, simulate
@@ -57,7 +57,7 @@ __all__ = [
     "MonteCarloResult", "NMPC", "NMPCSolution", "Controller", "Problem", "QPSolution", "RESULTS", "RNMPC",
     "RNMPCSolution", "RRLSSolution", "TuneResult", "Trajectory", "case1_references", "case2_references",
     "closed_loop_objective", "DayNightLight", "day_night_light", "draw_parameters", "droop_rhs", "equilibrium",
-    "golden_section", "growth_extremes", "linearize", "make_problem", "monte_carlo", "paper_problem",
+    "golden_section", "growth_extremes", "linearize", "make_problem", "monte_carlo", "noise_keys", "paper_problem",
     "predict", "rk4_step", "rrls", "rrls_lower_level", "simulate", "simulate_batch", "solve_box_qp", "step_sample",
     "summarize", "theta_mirror", "theta_real", "tune",
 ]
