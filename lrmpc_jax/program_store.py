@@ -391,16 +391,27 @@ def _fresh_compile():
     except ImportError:  # pragma: no cover
         yield
         return
-    original = getattr(compiler, "_cache_read", None)
-    if original is None:  # pragma: no cover - another JAX
+    if getattr(compiler, "_cache_read", None) is None:  # pragma: no cover - another JAX
         yield
         return
+    # several threads may compile at once (their compiles overlap: XLA releases the GIL): the hook
+    # goes in with the first and comes out with the last (meanwhile other compiles of the process
+    # skip the cache read too: slower, never wrong)
     with _compile_lock:
-        compiler._cache_read = lambda *a, **k: (None, None)
-        try:
-            yield
-        finally:
-            compiler._cache_read = original
+        if _FRESH[0] == 0:
+            _FRESH[1] = compiler._cache_read
+            compiler._cache_read = lambda *a, **k: (None, None)
+        _FRESH[0] += 1
+    try:
+        yield
+    finally:
+        with _compile_lock:
+            _FRESH[0] -= 1
+            if _FRESH[0] == 0:
+                compiler._cache_read = _FRESH[1]
+
+
+_FRESH: list = [0, None]  # compiles inside _fresh_compile now, and JAX's own _cache_read meanwhile
 
 
 _ONE_DEVICE: list = []

@@ -215,3 +215,30 @@ def test_pruning_keeps_the_folder_under_its_limit(tmp_path, monkeypatch):
     before = ps.stats()["loaded"]
     lj.simulate(c, prob.x0, 0.7, 25.0, steps=4, noise_std=0.0)
     assert ps.stats()["loaded"] == before + 1
+
+
+def test_fresh_compiles_overlap_across_threads_and_restore_the_cache_read():
+    """Two threads compiling into the store at once (``lrmpc reproduce`` compiles two controllers'
+    programs side by side): both run inside the no-cache-read hook at the same time (no lock
+    serialises them), and JAX's own ``_cache_read`` is back when the last one leaves."""
+    import threading
+
+    from jax._src import compiler
+
+    original = compiler._cache_read
+    barrier = threading.Barrier(2, timeout=20)  # a lock held across the hook would time out here
+    inside = []
+
+    def work():
+        with ps._fresh_compile():
+            barrier.wait()
+            inside.append(compiler._cache_read is not original)
+            barrier.wait()
+
+    threads = [threading.Thread(target=work) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert inside == [True, True]
+    assert compiler._cache_read is original

@@ -106,17 +106,36 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     draws = [dict(case1, theta_plant=th, key=kk, light=CONSTANT_LIGHT)
              for th, kk in zip(np.asarray(lj.draw_parameters(prob, k3, runs, 0.3)), np.asarray(noise_keys(k3, runs)),
                                strict=True)]
-    loops, mc = {}, {}
-    for name, c in ctrls.items():
+    idx = np.arange(steps)[:, None] + np.arange(prob.Np)[None, :]
+    U, Yr = np.asarray(ref.u_ref)[idx], np.asarray(ref.y_ref)[idx]
+
+    def batch(c):
         t0 = time.perf_counter()
         res = lj.simulate_batch(c, list(singles.values()) + draws, steps=steps,
                                 fast_compile=quick)  # 15 runs: compiling dominates (lrmpc_jax.compile_options)
         res = jax.device_get(jax.block_until_ready(res))
-        dt = time.perf_counter() - t0
-        loops[name] = {label: jax.tree_util.tree_map(lambda a, i=i: a[i], lj.Trajectory(
-            *(getattr(res, f) for f in lj.Trajectory._fields))) for i, label in enumerate(singles)}
-        mc[name] = (jax.tree_util.tree_map(lambda a: a[len(singles):], res), dt)
-        bar.update()
+        return res, time.perf_counter() - t0
+
+    def compile_solve(c):  # the program Table III times (the same shapes and warm start as _time_solves)
+        x = jnp.asarray(np.asarray(prob.x0)[None])[0]
+        jax.block_until_ready(c.solve(x, jnp.asarray(U[:1])[0], jnp.asarray(Yr[:1])[0], warm=c.init_warm(U[0])))
+
+    # the controllers' programs compile two at a time (XLA compiles outside Python's lock: on two cores
+    # the compiles overlap); every result is the same bit for bit as one after the other
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        jobs = {name: pool.submit(batch, c) for name, c in ctrls.items()}
+        solves = [pool.submit(compile_solve, c) for c in ctrls.values()]
+        loops, mc = {}, {}
+        for name, job in jobs.items():
+            res, dt = job.result()
+            loops[name] = {label: jax.tree_util.tree_map(lambda a, i=i: a[i], lj.Trajectory(
+                *(getattr(res, f) for f in lj.Trajectory._fields))) for i, label in enumerate(singles)}
+            mc[name] = (jax.tree_util.tree_map(lambda a: a[len(singles):], res), dt)
+            bar.update()
+        for job in solves:
+            job.result()
 
     # ---------------- scenario 1
     s1 = {n: v["s1"] for n, v in loops.items()}
@@ -128,8 +147,6 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
 
     # ---------------- scenario 2 (Table III): per-sample time on the scenario-1 states
     bar.set_description(tasks[1])
-    idx = np.arange(steps)[:, None] + np.arange(prob.Np)[None, :]
-    U, Yr = np.asarray(ref.u_ref)[idx], np.asarray(ref.y_ref)[idx]
     rows3, s2 = [], {}
     for name, c in ctrls.items():
         xs = np.asarray(s1[name].x[:-1]).copy()
@@ -149,7 +166,8 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     rows4, s3 = [], {}
     for name, (r, dt) in mc.items():
         s = lj.summarize(r)
-        s["wall_time_s_incl_compile"] = dt  # the controller's whole batch (these runs and the 5 scenarios)
+        # the controller's whole batch (these runs and the 5 scenarios), compiled beside another controller's
+        s["wall_time_s_incl_compile"] = dt
         s3[name] = s
         p = PAPER_TABLE4.get(name, (np.nan, np.nan))
         rows4.append([name, s["mean_of_mean_error"], s["std_of_mean_error"], p[0], p[1], s["failed_solves"],
