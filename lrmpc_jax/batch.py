@@ -32,7 +32,7 @@ import numpy as np
 
 from . import _checks, program_store
 from .compile_options import FAST_COMPILE, at_top_level
-from .montecarlo import AUTO_CHUNK, MonteCarloResult
+from .montecarlo import MonteCarloResult, chunk_runs, run_result
 from .simulate import check_estimator, check_integral_gain, simulate_core, split_light
 
 __all__ = ["RUN_KEYS", "simulate_batch"]
@@ -48,12 +48,7 @@ def _run_scenarios(ctrl, x0, u_ref, y_ref, theta, keys, noise_std, integral_gain
     def one(x0_, u_, y_, th, k, ns, ki, lt):
         tr = simulate_core(ctrl, x0_, u_, y_, th, k, ns, steps=steps, light=light if lt is None else lt,
                            fallback=fallback, integral_gain=ki, estimator=estimator)
-        e = tr.error
-        unhealthy = jnp.sum(~tr.plant_ok)
-        return MonteCarloResult(
-            *tr, theta=th, mean_error=jnp.mean(e, axis=0), rms_error=jnp.sqrt(jnp.mean(e * e, axis=0)),
-            max_abs_error=jnp.max(jnp.abs(e), axis=0), failures=jnp.sum(~tr.info.converged),
-            fallbacks=jnp.sum(tr.info.fallback), unhealthy=unhealthy, healthy=unhealthy == 0)
+        return run_result(tr, th)
 
     return jax.vmap(one)(x0, u_ref, y_ref, theta, keys, noise_std, integral_gain, light_traced)
 
@@ -197,14 +192,7 @@ def simulate_batch(ctrl, runs: Sequence[Mapping[str, Any]], *, steps: int, fallb
         raise ValueError(f"`fast_compile` must be True or False, got {fast_compile!r}")
     check_estimator(estimator, prob)
     n = len(runs)
-    if chunk_size == "auto":
-        chunk = min(n, AUTO_CHUNK)
-    elif chunk_size is None:
-        chunk = n
-    elif isinstance(chunk_size, (int, np.integer)) and not isinstance(chunk_size, bool) and chunk_size >= 1:
-        chunk = int(chunk_size)
-    else:
-        raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
+    chunk = chunk_runs(chunk_size, n)
     data, light, light_traced = _stack_runs(prob, runs, int(steps))
     args = (data["x0"], data["u_ref"], data["y_ref"], data["theta_plant"], data["key"], data["noise_std"],
             data["integral_gain"], light_traced)

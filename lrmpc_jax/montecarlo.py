@@ -96,14 +96,33 @@ def _run_batch(ctrl, x0, u_ref, y_ref, thetas, keys, noise_std, steps, light, fa
         tr = simulate_core(ctrl, x0, u_ref, y_ref, theta, k, noise_std, steps=steps, light=light, fallback=fallback,
                            integral_gain=integral_gain, estimator=estimator, plant=plant, plant_tol=plant_tol,
                            plant_max_steps=plant_max_steps, faults=faults)
-        e = tr.error
-        unhealthy = jnp.sum(~tr.plant_ok)
-        return MonteCarloResult(
-            *tr, theta=theta, mean_error=jnp.mean(e, axis=0), rms_error=jnp.sqrt(jnp.mean(e * e, axis=0)),
-            max_abs_error=jnp.max(jnp.abs(e), axis=0), failures=jnp.sum(~tr.info.converged),
-            fallbacks=jnp.sum(tr.info.fallback), unhealthy=unhealthy, healthy=unhealthy == 0)
+        return run_result(tr, theta)
 
     return jax.vmap(one)(thetas, keys)
+
+
+def run_result(tr, theta) -> MonteCarloResult:
+    """One run's row of a :class:`MonteCarloResult`: its trajectory, plant parameters and summaries (traced)."""
+    e = tr.error
+    unhealthy = jnp.sum(~tr.plant_ok)
+    return MonteCarloResult(
+        *tr, theta=theta, mean_error=jnp.mean(e, axis=0), rms_error=jnp.sqrt(jnp.mean(e * e, axis=0)),
+        max_abs_error=jnp.max(jnp.abs(e), axis=0), failures=jnp.sum(~tr.info.converged),
+        fallbacks=jnp.sum(tr.info.fallback), unhealthy=unhealthy, healthy=unhealthy == 0)
+
+
+def chunk_runs(chunk_size, n: int) -> int:
+    """The runs per jitted call for ``chunk_size`` = ``"auto"`` (up to :data:`AUTO_CHUNK`), None (all
+    ``n``) or an integer >= 1 (checked: ValueError naming ``chunk_size``)."""
+    if isinstance(chunk_size, str):
+        if chunk_size != "auto":
+            raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
+        return n if n <= AUTO_CHUNK else AUTO_CHUNK
+    if chunk_size is None:
+        return n
+    if not isinstance(chunk_size, (int, np.integer)) or isinstance(chunk_size, bool) or chunk_size < 1:
+        raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
+    return int(chunk_size)
 
 
 _BATCH_STATIC = ("steps", "light", "fallback", "plant", "plant_max_steps")
@@ -270,16 +289,7 @@ def monte_carlo(ctrl: Union[Any, Sequence[Any], Mapping[str, Any]], key, n_runs:
         plant_kw.update(light_traced=light_traced)
 
     mesh = _mesh()
-    if isinstance(chunk_size, str):
-        if chunk_size != "auto":
-            raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
-        chunk = n if n <= AUTO_CHUNK else AUTO_CHUNK
-    elif chunk_size is None:
-        chunk = n
-    else:
-        if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
-            raise ValueError(f"`chunk_size` must be 'auto', None or an integer >= 1, got {chunk_size!r}")
-        chunk = int(chunk_size)
+    chunk = chunk_runs(chunk_size, n)
     if not isinstance(fast_compile, (bool, np.bool_)):
         raise ValueError(f"`fast_compile` must be True or False, got {fast_compile!r}")
     if gather not in ("all", "summary"):
