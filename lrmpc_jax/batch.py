@@ -33,7 +33,7 @@ import numpy as np
 from . import _checks, program_store
 from .compile_options import FAST_COMPILE, at_top_level
 from .montecarlo import MonteCarloResult, chunk_runs, run_result
-from .simulate import check_estimator, check_integral_gain, simulate_core, split_light
+from .simulate import check_estimator, check_integral_gain, sequence_np, simulate_core, split_light
 
 __all__ = ["RUN_KEYS", "simulate_batch"]
 
@@ -59,16 +59,6 @@ _run_jit = program_store.jit(_run_scenarios, static_argnames=_STATIC)
 _run_jit_fast = program_store.jit(_run_scenarios, static_argnames=_STATIC, compiler_options=FAST_COMPILE)
 
 
-def _sequence(name, v, n, width):
-    """``simulate``'s reference rule in NumPy: a scalar (or a [width] vector) is a constant sequence of
-    ``n`` samples, a sequence must have ``n`` of them."""
-    shape = (n,) if width == 1 else (n, width)
-    a = _checks.check_array(name, v)
-    if a.ndim == 0 or (width > 1 and a.shape == (width,)):
-        return np.broadcast_to(a, shape)
-    return _checks.check_array(name, a, shape)
-
-
 def _stack_runs(prob, runs, steps):
     """The runs' data, checked (in NumPy: no JAX operation per run) and stacked: a dict of arrays with a
     leading run axis, the static light (a plain function shared by every run, or None) and the stacked
@@ -92,8 +82,8 @@ def _stack_runs(prob, runs, steps):
         x0 = _checks.check_array(f"runs[{i}]['x0']", prob.x0 if r.get("x0") is None else r["x0"], (nx,))
         prob.model.check_state(f"runs[{i}]['x0']", x0)
         cols["x0"].append(x0)
-        cols["u_ref"].append(_sequence(f"runs[{i}]['u_ref']", r["u_ref"], n_ref, nu))
-        cols["y_ref"].append(_sequence(f"runs[{i}]['y_ref']", r["y_ref"], n_ref, ny))
+        cols["u_ref"].append(sequence_np(f"runs[{i}]['u_ref']", r["u_ref"], n_ref, nu))
+        cols["y_ref"].append(sequence_np(f"runs[{i}]['y_ref']", r["y_ref"], n_ref, ny))
         th = _checks.check_array(f"runs[{i}]['theta_plant']",
                                  prob.theta_nom if r.get("theta_plant") is None else r["theta_plant"],
                                  (prob.model.ntheta,))

@@ -134,13 +134,18 @@ def _as_sequence(name, v, n, width=1):
     a sequence is checked."""
     shape = (n,) if width == 1 else (n, width)
     if _checks.is_concrete(v):
-        a = np.asarray(v, dtype=np.float64)
-        if a.ndim == 0 or (width > 1 and a.shape == (width,)):
-            a = np.broadcast_to(a, shape).copy()
-        _checks.check_array(name, a, shape)
-        return jnp.asarray(a)
+        return jnp.asarray(sequence_np(name, v, n, width))
     v = jnp.asarray(v, jnp.float64)
     return jnp.broadcast_to(v, shape) if v.ndim < len(shape) else v
+
+
+def sequence_np(name, v, n, width=1):
+    """:func:`_as_sequence` of a concrete value, in NumPy (checked, float64)."""
+    shape = (n,) if width == 1 else (n, width)
+    a = np.asarray(v, dtype=np.float64)
+    if a.ndim == 0 or (width > 1 and a.shape == (width,)):
+        a = np.broadcast_to(a, shape)
+    return _checks.check_array(name, a, shape)
 
 
 def simulate(ctrl, x0, u_ref, y_ref, *, steps: int, theta_plant=None, light: Optional[Callable] = None,

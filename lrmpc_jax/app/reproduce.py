@@ -67,7 +67,6 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
     from tqdm.auto import tqdm
 
     import lrmpc_jax as lj
-    from lrmpc_jax.montecarlo import noise_keys
 
     os.makedirs(out, exist_ok=True)
     prob = lj.paper_problem()
@@ -104,7 +103,7 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
                "i1": dict(case1, theta_plant=theta_real, key=k1, light=CONSTANT_LIGHT, integral_gain=INTEGRAL_GAIN),
                "i4": dict(light, theta_plant=theta_real, key=k4, integral_gain=INTEGRAL_GAIN)}
     draws = [dict(case1, theta_plant=th, key=kk, light=CONSTANT_LIGHT)
-             for th, kk in zip(np.asarray(lj.draw_parameters(prob, k3, runs, 0.3)), np.asarray(noise_keys(k3, runs)),
+             for th, kk in zip(np.asarray(lj.draw_parameters(prob, k3, runs, 0.3)), np.asarray(lj.noise_keys(k3, runs)),
                                strict=True)]
     idx = np.arange(steps)[:, None] + np.arange(prob.Np)[None, :]
     U, Yr = np.asarray(ref.u_ref)[idx], np.asarray(ref.y_ref)[idx]
@@ -117,8 +116,8 @@ def reproduce(out: str = "results", runs: int = 100, quick: bool = False, seed: 
         return res, time.perf_counter() - t0
 
     def compile_solve(c):  # the program Table III times (the same shapes and warm start as _time_solves)
-        x = jnp.asarray(np.asarray(prob.x0)[None])[0]
-        jax.block_until_ready(c.solve(x, jnp.asarray(U[:1])[0], jnp.asarray(Yr[:1])[0], warm=c.init_warm(U[0])))
+        jax.block_until_ready(c.solve(jnp.asarray(np.asarray(prob.x0)), jnp.asarray(U[0]), jnp.asarray(Yr[0]),
+                                      warm=c.init_warm(U[0])))
 
     # the controllers' programs compile two at a time (XLA compiles outside Python's lock: on two cores
     # the compiles overlap); every result is the same bit for bit as one after the other
