@@ -167,11 +167,16 @@ print(json.dumps(rec))
 """
 
 
-def compare_emitters(em, names, steps, runs, repeats, reps, tree=None):
-    """``--emitters``: default vs fast-compiling XLA emitters, fresh processes, alternating."""
+def compare_emitters(em, names, steps, runs, repeats, reps, tree=None, smoke=False):
+    """``--emitters``: default vs fast-compiling XLA emitters, fresh processes, alternating.
+    ``smoke``: XLA's optimisation-level flags of this process stay (the test suite's no-opt
+    flags, ``lrmpc_jax.compile_options.NO_OPT_FLAGS``: the smoke run checks that it runs)."""
     env = dict(os.environ, LRMPC_CACHE_DIR="off")
     env.pop("LRMPC_PROGRAM_STORE", None)  # only the command's own store (in its cache folder)
-    env.pop("XLA_FLAGS", None)
+    kept = [f for f in env.pop("XLA_FLAGS", "").split()
+            if smoke and ("optimization_level" in f or "expensive_passes" in f)]
+    if kept:
+        env["XLA_FLAGS"] = " ".join(kept)
     if tree:
         env["PYTHONPATH"] = os.path.abspath(tree)
     for name in names:
@@ -236,7 +241,7 @@ def main():
     args = ap.parse_args()
     em = Emitter(common=smoke_fields(args))
     if args.smoke:  # the smoke run goes through both paths
-        compare_emitters(em, ["NMPC"], 3, 2, 1, 2, args.tree)
+        compare_emitters(em, ["NMPC"], 3, 2, 1, 2, args.tree, smoke=True)
     elif args.emitters:
         compare_emitters(em, args.controllers.split(","), 144, args.runs, args.repeats, 5, args.tree)
         return

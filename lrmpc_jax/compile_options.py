@@ -20,7 +20,13 @@ So:
   study) unless ``fast_compile=True`` (small studies, where compiling dominates:
   ``lrmpc reproduce --quick`` uses it);
 * :func:`use_fast_compile` turns the option on for *every* program of a process
-  (through ``XLA_FLAGS``, before the first computation): the test suite does this.
+  (through ``XLA_FLAGS``, before the first computation); ``use_fast_compile(optimize=False)``
+  also lowers XLA's LLVM optimisation (:data:`NO_OPT_FLAGS`, what JAX's
+  ``jax_disable_most_optimizations`` sets): programs compile in about half the time again
+  but *run* 2-3 times slower (an LRMPC ``solve`` 0.25 -> 0.63 ms, one closed loop of 144
+  samples 30 -> 100 ms, its first ``simulate`` 2.7 -> 1.9 s, measured side by side on the
+  2-core CPU). Never the library's default; the test suite runs this way (its 3000
+  programs are compiled far more than run: 18 -> 12 min).
 
 These are per-program options (``jax.jit(..., compiler_options=...)``): importing
 ``lrmpc_jax`` changes no global setting. Other backends than the CPU ignore them.
@@ -33,7 +39,8 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["FAST_COMPILE", "FAST_COMPILE_FLAGS", "at_top_level", "use_fast_compile", "fast_compile_active"]
+__all__ = ["FAST_COMPILE", "FAST_COMPILE_FLAGS", "NO_OPT_FLAGS", "at_top_level", "use_fast_compile",
+           "fast_compile_active"]
 
 _OFF = ("0", "false", "no", "off")
 
@@ -50,6 +57,10 @@ FAST_COMPILE = None if _env_off() else {"xla_cpu_use_fusion_emitters": False}
 
 #: the same as ``XLA_FLAGS`` entries (every program of a process)
 FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+#: ``XLA_FLAGS`` entries of ``use_fast_compile(optimize=False)``: no LLVM optimisation of the
+#: generated code (compiles faster, runs slower; for processes that compile far more than they run)
+NO_OPT_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
 
 
 def at_top_level() -> bool:
@@ -75,10 +86,11 @@ def _backend_started() -> bool:
     return bool(getattr(xla_bridge, "_backends", {1: None}))
 
 
-def use_fast_compile(env=None) -> bool:
+def use_fast_compile(env=None, optimize: bool = True) -> bool:
     """Add :data:`FAST_COMPILE_FLAGS` to ``XLA_FLAGS`` (every program of this process and of
     the processes it starts), unless ``XLA_FLAGS`` already chooses the emitters or
-    ``LRMPC_FAST_COMPILE=0`` is set.
+    ``LRMPC_FAST_COMPILE=0`` is set. ``optimize=False``: :data:`NO_OPT_FLAGS` as well (unless
+    ``XLA_FLAGS`` already sets XLA's optimisation level): compiles faster still, runs slower.
 
     Call it before the first computation: XLA reads its flags once, when JAX creates the
     backend. Returns True when the fast-compiling emitters are in effect afterwards; False
@@ -98,7 +110,10 @@ def use_fast_compile(env=None) -> bool:
         return fast_compile_active(env)
     if _backend_started():
         return False
-    env["XLA_FLAGS"] = (flags + " " + " ".join(FAST_COMPILE_FLAGS)).strip()
+    extra = list(FAST_COMPILE_FLAGS)
+    if not optimize and "xla_backend_optimization_level" not in flags:
+        extra += NO_OPT_FLAGS
+    env["XLA_FLAGS"] = (flags + " " + " ".join(extra)).strip()
     return True
 
 

@@ -8,13 +8,15 @@ import os
 os.environ["LRMPC_PROGRAM_STORE"] = "off"
 
 # The suite is mostly XLA compiling (thousands of small programs): every program compiles
-# with XLA's faster-compiling CPU emitters (lrmpc_jax.compile_options; about half the compile
-# time, the same results to rounding). Subprocesses (command-line runs, benchmark smoke runs,
-# notebook kernels) inherit it through XLA_FLAGS. LRMPC_FAST_COMPILE=0 runs with XLA's defaults
-# (tests/test_compile_options.py compares the two in fresh processes either way).
+# with XLA's faster-compiling CPU emitters and without LLVM optimisation of the generated code
+# (lrmpc_jax.compile_options, use_fast_compile(optimize=False): the compile time of the suite
+# 1030 -> 451 s, its wall time 18:04 -> 11:46 on the 2-core machine; programs run 2-3x slower,
+# the results agree to rounding). Subprocesses (command-line runs, benchmark smoke runs, notebook
+# kernels, the jax.distributed groups) inherit it through XLA_FLAGS. LRMPC_FAST_COMPILE=0 runs
+# with XLA's defaults (tests/test_compile_options.py compares the two in fresh processes either way).
 from lrmpc_jax.compile_options import use_fast_compile
 
-use_fast_compile()
+use_fast_compile(optimize=False)
 
 import jax
 
@@ -82,10 +84,11 @@ def _count_compiles(request):
     from lrmpc_jax.app.compile_stats import CompileStats
 
     stats = CompileStats.start()
-    n0, c0, t0 = stats.programs, stats.compile_s, time.perf_counter()
+    n0, c0, tr0, lo0, t0 = stats.programs, stats.compile_s, stats.trace_s, stats.lower_s, time.perf_counter()
     yield
     _MODULE_STATS[request.module.__name__] = {"programs": stats.programs - n0,
                                               "compile_s": round(stats.compile_s - c0, 2),
+                                              "trace_lower_s": round(stats.trace_s - tr0 + stats.lower_s - lo0, 2),
                                               "wall_s": round(time.perf_counter() - t0, 2)}
 
 
@@ -109,12 +112,13 @@ def pytest_terminal_summary(terminalreporter):
     if not _MODULE_STATS:
         return
     rows = sorted(_MODULE_STATS.items(), key=lambda kv: -kv[1]["wall_s"])
-    tot = {k: round(sum(r[k] for _, r in rows), 1) for k in ("programs", "compile_s", "wall_s")}
+    tot = {k: round(sum(r[k] for _, r in rows), 1) for k in ("programs", "compile_s", "trace_lower_s", "wall_s")}
     terminalreporter.write_sep("-", f"XLA programs compiled per module (total {tot['programs']:.0f} programs, "
-                                    f"{tot['compile_s']} s compiling, {tot['wall_s']} s in modules)")
+                                    f"{tot['compile_s']} s compiling, {tot['trace_lower_s']} s tracing and lowering, "
+                                    f"{tot['wall_s']} s in modules)")
     for name, r in rows[:12]:
         terminalreporter.write_line(f"{name:40s} {r['wall_s']:8.1f} s  {r['programs']:6d} programs  "
-                                    f"{r['compile_s']:7.1f} s compile")
+                                    f"{r['compile_s']:7.1f} s compile  {r['trace_lower_s']:7.1f} s trace+lower")
     path = os.environ.get("LRMPC_TEST_STATS")
     if path:
         import json

@@ -5,8 +5,8 @@
 2. The options change the compiler and not the answers: in a fresh process with XLA's default
    emitters, the single-run programs (``simulate``, ``solve``) compile with the per-program
    options and a Monte-Carlo batch with and without ``fast_compile``; in a second fresh process
-   every program compiles with the fast emitters (``XLA_FLAGS``). Closed loops and batches of the
-   NMPC and the LRMPC agree to rounding across all of them, and the process-wide flag is seen in
+   every program compiles with the fast emitters (``XLA_FLAGS``). Closed loops of the NMPC and the
+   LRMPC and batches of the LRMPC agree to rounding across all of them, and the process-wide flag is seen in
    effect in the second process only. (That the options make compiling faster is measured, not
    tested: ``benchmarks/bench_compile.py``.)
 """
@@ -34,6 +34,12 @@ def test_use_fast_compile_respects_the_user_and_the_backend(monkeypatch):
     assert C.use_fast_compile(mine) is False and mine["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
     off = {"LRMPC_FAST_COMPILE": "0"}
     assert C.use_fast_compile(off) is False and "XLA_FLAGS" not in off
+    noopt = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}  # optimize=False: no LLVM optimisation as well
+    assert C.use_fast_compile(noopt, optimize=False) is True
+    assert noopt["XLA_FLAGS"].split() == ["--xla_cpu_multi_thread_eigen=false", *C.FAST_COMPILE_FLAGS, *C.NO_OPT_FLAGS]
+    level = {"XLA_FLAGS": "--xla_backend_optimization_level=2"}  # the user's optimisation level stays
+    assert C.use_fast_compile(level, optimize=False) is True
+    assert level["XLA_FLAGS"].split() == ["--xla_backend_optimization_level=2", *C.FAST_COMPILE_FLAGS]
     monkeypatch.setattr(C, "_backend_started", lambda: True)
     late = {}
     assert C.use_fast_compile(late) is False and "XLA_FLAGS" not in late
@@ -69,7 +75,8 @@ for name in ("NMPC", "LRMPC"):  # the LRMPC's programs are those where the emitt
     tr = lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=6, theta_plant=lj.theta_real(prob), noise_std=0.1,
                      key=jax.random.PRNGKey(4))
     out[name + "_sim_x"], out[name + "_sim_u"] = np.asarray(tr.x), np.asarray(tr.u)
-    for fast in (False, True):
+    for fast in ((False, True) if name == "LRMPC" else ()):  # the batches: the LRMPC's (compiling them at
+        # XLA's default optimisation is most of this test's minute; the NMPC's batch adds no other code path)
         mc = lj.monte_carlo(c, jax.random.PRNGKey(5), n_runs=3, steps=6, fast_compile=fast)
         out[f"{name}_mc{int(fast)}_x"], out[f"{name}_mc{int(fast)}_u"] = np.asarray(mc.x), np.asarray(mc.u)
 np.savez(sys.argv[1], **out)
@@ -99,8 +106,7 @@ def test_fast_options_change_the_compiler_not_the_answers(tmp_path):
     for k in ref_keys:
         np.testing.assert_allclose(a[k.replace("_mc0_", "_mc1_")], a[k], rtol=1e-12, atol=1e-13,
                                    err_msg=f"{k}: monte_carlo fast_compile=True vs False")
-    for name in ("NMPC", "LRMPC"):  # the batch's first run is a closed loop like the single one
-        assert a[f"{name}_mc0_x"].shape[1:] == a[f"{name}_sim_x"].shape
+    assert a["LRMPC_mc0_x"].shape[1:] == a["LRMPC_sim_x"].shape  # the batch's runs are closed loops like the single one
 
 
 def test_cli_montecarlo_passes_fast_compile(monkeypatch, tmp_path):

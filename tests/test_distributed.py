@@ -33,7 +33,9 @@ def _free_port():
 
 def _start_group(n, outdir, extra=()):
     port = _free_port()
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="", PYTHONUNBUFFERED="1")
+    # one CPU device per process (no device-count flag); the suite's compile flags (conftest) stay
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags, PYTHONUNBUFFERED="1")
     env.pop("LRMPC_COORDINATOR", None)
     procs = []
     for i in range(n):
