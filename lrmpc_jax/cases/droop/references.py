@@ -108,11 +108,13 @@ CASE1_D_REF = ((0.0, 0.7105), (0.2, 0.1031), (0.4, 0.6407), (0.65, 1.4515), (0.8
 
 
 def case1_d_ref(t, table=CASE1_D_REF):
-    """D_ref(t) of case 1 (piecewise constant, see :data:`CASE1_D_REF`)."""
-    starts = jnp.asarray([s for s, _ in table])
-    vals = jnp.asarray([v for _, v in table])
-    i = jnp.sum(t[..., None] >= starts - 1e-12, axis=-1) - 1
-    return vals[jnp.clip(i, 0, len(table) - 1)]
+    """D_ref(t) of case 1 (piecewise constant, see :data:`CASE1_D_REF`); NumPy in, NumPy out
+    (a traced ``t``: jax.numpy)."""
+    xp = np if isinstance(t, np.ndarray) else jnp
+    starts = xp.asarray([s for s, _ in table])
+    vals = xp.asarray([v for _, v in table])
+    i = xp.sum(t[..., None] >= starts - 1e-12, axis=-1) - 1
+    return vals[xp.clip(i, 0, len(table) - 1)]
 
 
 class References(NamedTuple):
@@ -142,10 +144,12 @@ def case1_references(prob, steps=144, x0=None, table=CASE1_D_REF) -> References:
     """
     n = steps + prob.Np
     x0 = prob.x0 if x0 is None else jnp.asarray(x0, jnp.float64)
-    t = prob.Ts * jnp.arange(n, dtype=jnp.float64)
-    u_ref = case1_d_ref(t, table)
+    # the times and the piecewise-constant D_ref on the host (the same floats as jax.numpy's,
+    # without a dozen small XLA programs to compile before the first result)
+    t = prob.Ts * np.arange(n, dtype=np.float64)
+    u_ref = jnp.asarray(case1_d_ref(t, table))
     y_ref = response(prob, x0, u_ref)
-    return References(u_ref, y_ref, t)
+    return References(u_ref, y_ref, jnp.asarray(t))
 
 
 # ---------------------------------------------------------------- case 2
