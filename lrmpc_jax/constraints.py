@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -24,18 +25,18 @@ __all__ = ["Rows", "rows", "values", "jacobian", "violations", "with_rate_rows",
 
 
 class Rows(NamedTuple):
-    """Static description of the constraint rows over the horizon.
+    """The constraint rows over the horizon (static but for the weights).
 
     Attributes:
         pos: [m] int, position of each row's quantity in ``[x_{k+1..k+Np} flat, y flat]``.
         side: [m] +1 / -1.
-        weight: [m] soft weights (0: hard).
+        weight: [m] soft weights (0: hard), a JAX array (data: traced under ``jit``).
         hard: [m] bool; soft: [m] bool.
     """
 
     pos: np.ndarray
     side: np.ndarray
-    weight: np.ndarray
+    weight: jax.Array
     hard: np.ndarray
     soft: np.ndarray
 
@@ -45,16 +46,36 @@ class Rows(NamedTuple):
 
 
 def rows(prob) -> Rows:
-    """The rows of ``prob.constraint_layout`` repeated over the Np stages (static, numpy)."""
+    """The rows of ``prob.constraint_layout`` repeated over the Np stages (positions, sides and
+    hard/soft masks static, numpy; the weights from ``prob.x_soft``/``prob.y_soft``, data)."""
     nx, ny, Np = prob.model.nx, prob.model.ny, prob.Np
-    pos, side, weight = [], [], []
+    pos, side, soft = [], [], []
     for j in range(Np):
-        for kind, i, sd, w in prob.constraint_layout:
+        for kind, i, sd, is_soft in prob.constraint_layout:
             pos.append(j * nx + i if kind == "x" else Np * nx + j * ny + i)
             side.append(float(sd))
-            weight.append(float(w))
-    pos, side, weight = np.array(pos, int), np.array(side), np.array(weight)
-    return Rows(pos, side, weight, weight <= 0, weight > 0)
+            soft.append(bool(is_soft))
+    pos, side, soft = np.array(pos, int), np.array(side), np.array(soft, bool)
+    return Rows(pos, side, jnp.tile(_stage_weights(prob), Np), ~soft, soft)
+
+
+def _stage_weights(prob):
+    """[rows of one stage] the soft weights of ``prob.constraint_layout``'s rows (0 on hard rows),
+    gathered from ``x_soft``/``y_soft`` ([n] for both bounds, or [2, n]: lower, upper). The weights
+    stay arguments of the compiled programs (a sweep over them compiles nothing new)."""
+    layout = prob.constraint_layout
+    if not layout:
+        return jnp.zeros(0)
+    nx, ny = prob.model.nx, prob.model.ny
+    parts = []
+    for weights, n in ((prob.x_soft, nx), (prob.y_soft, ny)):
+        w = jnp.zeros((2, n)) if weights is None else jnp.asarray(weights, jnp.float64)
+        parts.append(jnp.broadcast_to(w, (2, n)).reshape(-1))  # [lower weights, upper weights]
+    table = jnp.concatenate(parts)
+    idx = np.array([(0 if kind == "x" else 2 * nx) + ((nx if kind == "x" else ny) if sd > 0 else 0) + i
+                    for kind, i, sd, _ in layout])
+    flags = np.array([bool(s) for *_, s in layout])
+    return jnp.where(flags, table[idx], 0.0)
 
 
 def _bounds(prob):
@@ -100,7 +121,7 @@ def with_rate_rows(prob, R: Rows) -> Rows:
         return R
     k = 2 * prob.Np * prob.model.nu
     return Rows(np.concatenate([R.pos, np.full(k, -1)]), np.concatenate([R.side, np.ones(k)]),
-                np.concatenate([R.weight, np.zeros(k)]), np.concatenate([R.hard, np.ones(k, bool)]),
+                jnp.concatenate([jnp.asarray(R.weight), jnp.zeros(k)]), np.concatenate([R.hard, np.ones(k, bool)]),
                 np.concatenate([R.soft, np.zeros(k, bool)]))
 
 

@@ -52,9 +52,11 @@ class Problem:
         du_min, du_max: optional [nu] bounds on the input moves u_{k+j} - u_{k+j-1}
             (hard; u_{k-1} = ``u_prev``); ``None``: none.
         constraint_layout: the rows of the state/output constraints of one stage
-            (static): ``(kind, index, side, weight)`` with kind ``"x"`` or ``"y"``,
-            side +1 for an upper and -1 for a lower bound, weight the soft penalty
-            (0: hard). Built by :func:`make_problem` from the finite bounds.
+            (static): ``(kind, index, side, soft)`` with kind ``"x"`` or ``"y"``,
+            side +1 for an upper and -1 for a lower bound, soft True for a soft row
+            (weight > 0) and False for a hard one. Built by :func:`make_problem` from
+            the finite bounds. The weights are data, not part of the layout: problems
+            that differ only in their soft weights share every compiled program.
         references: optional ``references(prob, steps) -> (u_ref, y_ref, ...)``
             giving the problem's default reference sequences of length
             ``steps + Np`` (static); :func:`~lrmpc_jax.monte_carlo` and
@@ -268,7 +270,8 @@ def make_problem(
 
 
 def _layout(x_min, x_max, x_soft, y_min, y_max, y_soft):
-    """The static constraint rows of one stage: (kind, index, side, soft weight)."""
+    """The static constraint rows of one stage: (kind, index, side, soft?). The weights themselves
+    are data (``x_soft``/``y_soft``, read by :func:`lrmpc_jax.constraints.rows`), not part of it."""
     rows = []
     for kind, lo, hi, soft in (("x", x_min, x_max, x_soft), ("y", y_min, y_max, y_soft)):
         if lo is None:
@@ -278,7 +281,7 @@ def _layout(x_min, x_max, x_soft, y_min, y_max, y_soft):
         for i in range(lo.shape[0]):
             for side, b, wt in ((1, hi[i], soft_hi[i]), (-1, lo[i], soft_lo[i])):
                 if np.isfinite(b):
-                    rows.append((kind, i, side, float(wt)))
+                    rows.append((kind, i, side, bool(wt > 0)))
     return tuple(rows)
 
 

@@ -24,6 +24,8 @@ the finite-difference step.
 4. The closed-loop tuning objective (``tuning.closed_loop_objective`` with the log-diag
    weights of ``weights_from_params``) on the constrained LRMPC, a few steps, and
    ``make_objective`` / ``tune`` on the constrained LRMPC and NMPC (accepted now; RNMPC refused).
+5. The soft weights are data: a new weight compiles no program, and d u / d x_soft of the NMPC
+   and the LRMPC at violated soft rows match central differences.
 
 Printed lines ``[fd] ...`` give the max relative error of each comparison (``-s``).
 """
@@ -535,3 +537,38 @@ def test_tuning_refuses_rnmpc_on_constrained_problems(con_prob):
         make_objective(ctrl, jax.random.PRNGKey(0), n_runs=1, steps=2)
     with pytest.raises(ValueError, match="RNMPC.*not differentiable"):
         tune(ctrl, jax.random.PRNGKey(0), n_train=1, n_test=1, steps=2, iterations=1, progress=False)
+
+
+# ============================================================================ 5. the soft weights are data
+
+
+def test_soft_weights_are_data_one_program_and_their_derivatives():
+    """``x_soft`` is an argument of the compiled programs, not part of the static layout: a problem
+    that differs only in its weights compiles nothing new and gives another solution; and the
+    inputs' derivatives with respect to the weights (NMPC: the implicit KKT system with the
+    violated rows' prices differentiated; LRMPC) match central differences at a point with
+    violated soft rows (T.CON_CASES[1], weight 0.3: the "soft 0.3, 2 violated" case above)."""
+    from lrmpc_jax.app.compile_stats import CompileStats
+
+    x, u_ref, y_ref, u_prev = (jnp.asarray(a) for a in T.CON_CASES[1])
+    base = T.make(R=np.diag([0.5, 0.3]), x_max=T.XMAX, x_soft=[0.3, 0.3])
+    other = base.replace(x_soft=[1.0, 1.0])
+    assert base.constraint_layout == other.constraint_layout == (("x", 0, 1, True), ("x", 1, 1, True))
+    stats = CompileStats.start()
+    for kind in (lj.NMPC, lj.LRMPC):
+        s0 = kind(base).solve(x, u_ref, y_ref, u_prev=u_prev)
+        n0 = stats.programs
+        s1 = kind(other).solve(x, u_ref, y_ref, u_prev=u_prev)
+        assert stats.programs == n0, f"{kind.__name__}: a new soft weight compiled {stats.programs - n0} programs"
+        assert bool(s0.converged) and bool(s1.converged)
+        assert np.abs(np.asarray(s1.u) - np.asarray(s0.u)).max() > 1e-6  # the weight is used, not a stale one
+
+        def u_of(rho, kind=kind):
+            return kind(base.replace(x_soft=rho)).solve_core(x, u_ref, y_ref, None, None, u_prev).u.reshape(-1)
+
+        rho0 = np.array([0.3, 0.3])
+        ad = np.asarray(jax.jit(jax.jacfwd(u_of))(jnp.asarray(rho0)))
+        f = jax.jit(u_of)
+        fd = _central_nmpc(lambda r: f(jnp.asarray(r)), rho0) if kind is lj.NMPC else _central(
+            lambda r: f(jnp.asarray(r)), rho0, h=1e-6)[0]
+        _report(f"{kind.__name__} d u / d x_soft", ad, fd, rtol=1e-5)

@@ -109,7 +109,8 @@ def implicit_kkt_argmin(cost, rows, z_star, params, free, eq, weight):
         z_star: [n] the KKT point, computed from stop-gradient inputs (its tangent is ignored).
         params: pytree of the traced data the solution depends on.
         free: [n] bool, entries not on a bound. eq: [m] bool, rows held as equalities.
-        weight: [m] constant linear prices of the rows in the objective.
+        weight: [m] linear prices of the rows in the objective (violated soft rows: their
+            weight, which may itself be differentiated: its tangent enters the stationarity).
     """
     return z_star
 
@@ -117,7 +118,7 @@ def implicit_kkt_argmin(cost, rows, z_star, params, free, eq, weight):
 @implicit_kkt_argmin.defjvp
 def _kkt_jvp(cost, rows, primals, tangents):
     z, params, free, eq, weight = primals
-    dparams = tangents[1]
+    dparams, dweight = tangents[1], tangents[4]
     z = jax.lax.stop_gradient(z)
     f = free.astype(z.dtype)
     e = eq.astype(z.dtype)
@@ -143,6 +144,7 @@ def _kkt_jvp(cost, rows, primals, tangents):
     Ki = _scaled_pinv(K, 1e-12)
     # the tangent map is linear in dparams (transposable for reverse mode)
     _, dg = jax.jvp(lambda p: jax.grad(lag)(z, p, lam), (params,), (dparams,))
+    dg = dg + J.T @ jnp.asarray(dweight, z.dtype)  # the prices' own tangent (soft weights that are data)
     _, dr = jax.jvp(lambda p: rows(z, p), (params,), (dparams,))
     sol = Ki @ jnp.concatenate([-dg * f, -dr * e])
     return z, sol[:n] * f
