@@ -379,9 +379,8 @@ def growth_extremes(prob: Problem):
     signs = prob.model.theta_increases_output
     if signs is None:
         raise ValueError("the model defines no `theta_increases_output` signs")
-    if _checks.is_concrete(prob.theta_nom, prob.dtheta_max):  # on the host: no eager XLA programs to compile
-        nom, half = np.asarray(prob.theta_nom, np.float64), np.asarray(prob.dtheta_max, np.float64)
-        hi = nom + np.asarray(signs, dtype=np.float64) * half
-        return jnp.asarray(hi), jnp.asarray(2.0 * nom - hi)
-    hi = prob.theta_nom + jnp.asarray(signs, dtype=jnp.float64) * prob.dtheta_max
-    return hi, 2.0 * prob.theta_nom - hi
+    # concrete data: on the host (no eager XLA programs to compile); traced: jax.numpy
+    xp = np if _checks.is_concrete(prob.theta_nom, prob.dtheta_max) else jnp
+    nom = xp.asarray(prob.theta_nom, dtype=xp.float64)
+    hi = nom + xp.asarray(signs, dtype=xp.float64) * xp.asarray(prob.dtheta_max, dtype=xp.float64)
+    return jnp.asarray(hi), jnp.asarray(2.0 * nom - hi)
