@@ -11,7 +11,7 @@ entries), twice. Every process's exit status is recorded: a negative status is a
 signal (a crash inside XLA would show as SIGSEGV / SIGABRT). One JSON line per
 phase and a final summary line with the number of crashes and failures.
 
-``--smoke``: 2 rounds and 2 concurrent runs of a tiny Monte-Carlo command.
+``--smoke``: 2 rounds and 2 concurrent runs of a tiny Monte-Carlo command (the NMPC, 2 runs of 3 samples).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ COMMANDS = {
     "mc": ["montecarlo", "--runs", "20", "--controllers", "nmpc,lrmpc,rnmpc"],
     "tune": ["tune", "--iterations", "2", "--train", "2", "--test", "4", "--steps", "48"],
     "reproduce-quick": ["reproduce", "--quick", "--no-progress"],
-    "tiny": ["montecarlo", "--runs", "2", "--steps", "3", "--controllers", "nmpc,lrmpc"],
+    "tiny": ["montecarlo", "--runs", "2", "--steps", "3", "--controllers", "nmpc"],
 }
 
 

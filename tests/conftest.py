@@ -71,6 +71,22 @@ def _release_compiled_programs():
     jax.clear_caches()
 
 
+# --- the order in which pytest-xdist hands out the modules (pyproject: --dist loadfile --no-loadscope-reorder) ---
+#: the longest modules (wall seconds in a full run on the 2-core machine, session 13: 214, 158, 95, 89, 78, 70,
+#: 60, 47, 45, 44, 33, 29; the other ~35 modules take 1-27 s) start first, so that the two workers finish
+#: together (longest-processing-time-first). xdist's default order (most tests first) started the few-test,
+#: long modules (benchmark smoke runs, notebooks, jax.distributed groups) last: one worker idled for the
+#: last ~40 s. A module missing from this list only runs later; nothing is skipped.
+LONGEST_FIRST = ("test_constrained_grads", "test_benchmarks_smoke", "test_mimo", "test_lrmpc_constraints",
+                 "test_distributed", "test_notebooks", "test_tuning", "test_rnmpc", "test_compile_options",
+                 "test_rrls", "test_program_store", "test_contract")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {m: i for i, m in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda it: rank.get(getattr(it.module, "__name__", "").rsplit(".", 1)[-1], len(rank)))  # stable
+
+
 # --- where the suite's time goes: XLA programs compiled and wall time per test module ---
 _MODULE_STATS: dict = {}
 

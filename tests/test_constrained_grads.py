@@ -370,15 +370,17 @@ def _nmpc_structure(prob, x, u_ref, y_ref, u_prev, u, rho):
 @functools.cache
 def _nmpc_case_fns():
     """Value and value-and-gradient (w.r.t. the problem data, x, u_ref, y_ref, u_prev) of a
-    weighted sum of the inputs of the constrained NMPC (one pair of jitted functions for every
-    case: the problem is an argument, so cases with one constraint layout share a compilation)."""
+    weighted sum of the inputs of the constrained NMPC (one jitted function for every case: the
+    problem is an argument, so cases with one constraint layout share a compilation)."""
     wts = jnp.asarray(np.random.default_rng(2).normal(size=(NP, 2)))
 
     def scalar(p, x, u_ref, y_ref, u_prev):
         s = lj.NMPC(p).solve_core(x, u_ref, y_ref, None, None, u_prev)
         return jnp.sum(wts * s.u), s
 
-    return jax.jit(lambda *a: scalar(*a)[0]), jax.jit(jax.value_and_grad(scalar, argnums=(0, 1, 2, 3, 4), has_aux=True))
+    vg = jax.jit(jax.value_and_grad(scalar, argnums=(0, 1, 2, 3, 4), has_aux=True))
+    # the values for the differences come from the same program (one compilation per layout, not two)
+    return (lambda *a: vg(*a)[0][0]), vg
 
 
 @pytest.mark.parametrize("name,rho,k,expect", NM_CASES, ids=[c[0] for c in NM_CASES])
@@ -501,9 +503,9 @@ def test_tune_constrained_problem_and_its_gradient(request, con_prob, kind):
 
     # the first sample's solve (the controller sees x0, u_prev = u_ref[0]) has active state rows
     V, W = weights_from_params(p0, NP)
-    s0 = with_weights(ctrl, V, W).solve_core(prob.x0, u_r[:NP], y_r[:NP], None, None, u_r[0])
-    X = np.asarray(integrate.rollout(prob.model, prob.x0, s0.u, prob.w, prob.theta_nom, prob.Td, prob.n_sub)[0])
-    if kind == "NMPC":
+    if kind == "NMPC":  # (op by op: cheaper than compiling one more NMPC program for one call)
+        s0 = with_weights(ctrl, V, W).solve_core(prob.x0, u_r[:NP], y_r[:NP], None, None, u_r[0])
+        X = np.asarray(integrate.rollout(prob.model, prob.x0, s0.u, prob.w, prob.theta_nom, prob.Td, prob.n_sub)[0])
         assert np.abs(X - T.XMAX).min() <= 1e-8 and np.all(X <= T.XMAX + 1e-8)
     else:  # robustly tightened rows active (as in the test above)
         (_, (s1, sl)), _ = request.getfixturevalue("lr")["vg"](with_weights(ctrl, V, W), prob.x0, y_r[:NP],
