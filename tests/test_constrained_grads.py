@@ -21,9 +21,10 @@ the finite-difference step.
    previous input, V, W, R, theta_nom and x_max at strictly complementary points (checked from
    the solution alone) with inputs on their bounds and active hard rows, violated soft rows and
    soft rows exactly at their bound; at a degenerate point the derivative is a one-sided one.
-4. The closed-loop tuning objective (``tuning.closed_loop_objective`` with the log-diag
-   weights of ``weights_from_params``) on the constrained LRMPC, a few steps, and
-   ``make_objective`` / ``tune`` on the constrained LRMPC and NMPC (accepted now; RNMPC refused).
+4. The closed-loop tuning objective (``make_objective``: the mean of ``tuning.closed_loop_objective``
+   over drawn plants, with the log-diag weights of ``weights_from_params``) on the constrained
+   LRMPC, a few steps, and ``make_objective`` / ``tune`` on the constrained LRMPC and NMPC
+   (accepted now; RNMPC refused). The LRMPC's checks share their compiled programs (same shapes).
 5. The soft weights are data: a new weight compiles no program, and d u / d x_soft of the NMPC
    and the LRMPC at violated soft rows match central differences.
 
@@ -43,10 +44,8 @@ import pytest
 
 import lrmpc_jax as lj
 from lrmpc_jax import integrate
-from lrmpc_jax.montecarlo import draw_parameters, noise_keys
 from lrmpc_jax.solvers.ineq_qp import solve_qp_core
 from lrmpc_jax.tuning import (
-    closed_loop_objective,
     make_objective,
     params_from_weights,
     tune,
@@ -258,22 +257,25 @@ def test_lrmpc_gradient_through_active_tightened_rows(request, kind, k, hard):
 
 @pytest.fixture(scope="module")
 def nmpc(con_prob):
+    """The constrained NMPC at T.CON_CASES[0] as a function of the state: value, solution and gradient
+    from the program of ``_nmpc_case_fns`` (the same constraint layout as the "hard" cases below:
+    one compilation for both)."""
     ctrl = lj.NMPC(con_prob)
     x, u_ref, y_ref, u_prev = (jnp.asarray(a) for a in T.CON_CASES[0])
-    wts = jnp.asarray(np.random.default_rng(1).normal(size=(NP, 2)))
+    _, vg_all, wts = _nmpc_case_fns()
 
-    def scalar(x_):
-        s = ctrl.solve_core(x_, u_ref, y_ref, None, None, u_prev)
-        return jnp.sum(wts * s.u), s
+    def vg(x_):
+        (val, sol), grads = vg_all(con_prob, x_, u_ref, y_ref, u_prev)
+        return (val, sol), grads[1]
 
-    return ctrl, x, jax.jit(jax.value_and_grad(scalar, has_aux=True))
+    return ctrl, x, vg, wts
 
 
 def test_constrained_nmpc_point_is_active_and_smooth(nmpc, con_prob):
     """The point of the gradient test below is a fair one: NMPC converges there with an active
     state row (x_max on a predicted state), and its inputs are smooth there (central differences
     with two steps agree), so a correct gradient exists."""
-    ctrl, x, vg = nmpc
+    ctrl, x, vg, _ = nmpc
     (_, sol), _ = vg(x)
     assert bool(sol.converged), int(sol.status)
     X = np.asarray(integrate.rollout(con_prob.model, x, sol.u, con_prob.w, con_prob.theta_nom, con_prob.Td,
@@ -298,15 +300,14 @@ def test_constrained_nmpc_gradient_matches_central_differences(nmpc):
     """``jax.grad`` of the constrained NMPC solve at the active point above (two inputs on their
     upper bound, five hard state rows active) against central differences; ``jax.jacfwd`` of the
     inputs gives the same derivative."""
-    ctrl, x, vg = nmpc
+    ctrl, x, vg, wts = nmpc
     g = np.asarray(vg(x)[1])
     fd = _central_nmpc(lambda v: float(vg(jnp.asarray(v))[0][0]), x)
     print(f"[fd] constrained NMPC: AD {g} vs FD {fd}")
     _report("constrained NMPC d(w'u)/dx", g, fd)
     u_ref, y_ref, u_prev = (jnp.asarray(a) for a in T.CON_CASES[0][1:])
     Jf = jax.jit(jax.jacfwd(lambda x_: ctrl.solve_core(x_, u_ref, y_ref, None, None, u_prev).u))(x)
-    wts = np.random.default_rng(1).normal(size=(NP, 2))
-    np.testing.assert_allclose(np.einsum("ij,ijk->k", wts, np.asarray(Jf)), g, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(np.einsum("ij,ijk->k", np.asarray(wts), np.asarray(Jf)), g, rtol=1e-12, atol=1e-14)
 
 
 #: (name, soft weight of x_max (None: hard), T.CON_CASES index, (inputs on a bound, rows held as equalities,
@@ -380,7 +381,7 @@ def _nmpc_case_fns():
 
     vg = jax.jit(jax.value_and_grad(scalar, argnums=(0, 1, 2, 3, 4), has_aux=True))
     # the values for the differences come from the same program (one compilation per layout, not two)
-    return (lambda *a: vg(*a)[0][0]), vg
+    return (lambda *a: vg(*a)[0][0]), vg, wts
 
 
 @pytest.mark.parametrize("name,rho,k,expect", NM_CASES, ids=[c[0] for c in NM_CASES])
@@ -393,7 +394,7 @@ def test_constrained_nmpc_gradients_through_active_sets(name, rho, k, expect):
     import dataclasses
 
     prob = T.make(R=np.diag([0.5, 0.3]), x_max=T.XMAX, **({} if rho is None else {"x_soft": [rho, rho]}))
-    val, vg = _nmpc_case_fns()
+    val, vg, _ = _nmpc_case_fns()
     x, u_ref, y_ref, u_prev = (jnp.asarray(a) for a in T.CON_CASES[k])
     (_, sol), (gp, gx, gu, gy, gup) = vg(prob, x, u_ref, y_ref, u_prev)
     assert bool(sol.converged), int(sol.status)
@@ -424,10 +425,11 @@ def test_constrained_nmpc_degenerate_active_set_gives_a_one_sided_derivative():
     and equals one of the two one-sided differences, not their average."""
     prob = T.make(R=np.diag([0.5, 0.3]), x_max=T.XMAX, du_min=[-0.1, -0.1], du_max=[0.1, 0.1])
     x, u_ref, y_ref, u_prev = (jnp.asarray(a) for a in T.CON_CASES[5])
-    u_of = jax.jit(lambda v: lj.NMPC(prob).solve_core(x, u_ref, y_ref, None, None, v).u.reshape(-1))
-    z = np.asarray(u_of(u_prev))
+    u_fn = lambda v: lj.NMPC(prob).solve_core(x, u_ref, y_ref, None, None, v).u.reshape(-1)
+    jac = jax.jit(jax.jacfwd(lambda v: (u_fn(v),) * 2, has_aux=True))  # one program: Jacobian and (aux) inputs
+    u_of = lambda v: jac(v)[1]
+    Jad, z = (np.asarray(a) for a in jac(u_prev))
     assert z[3] == 0.0 and abs(z[1] - z[3] - 0.1) < 1e-12  # on the bound and on the rate row at once
-    Jad = np.asarray(jax.jit(jax.jacfwd(u_of))(u_prev))
     assert np.all(np.isfinite(Jad))
     h = 1e-5
     e = jnp.asarray([0.0, h])
@@ -442,34 +444,52 @@ def test_constrained_nmpc_degenerate_active_set_gives_a_one_sided_derivative():
 # ============================================================================ 4. the closed-loop objective
 
 CL_STEPS, CL_RUNS = 4, 2
+#: the tuning checks of the NMPC: 2 samples, 1 drawn plant (the NMPC's closed loop runs longest)
+TUNE_STEPS, TUNE_RUNS = 2, 1
 
 
-def test_closed_loop_objective_gradient_constrained_lrmpc(lr, con_prob):
-    """d/d(log V, log W) of the tuning objective (closed_loop_objective with the log-diag weights)
-    on the constrained LRMPC, 4 samples x 2 drawn plants, against central differences; the first
-    sample's solve has active tightened rows at these weights."""
-    ctrl = lr["ctrl"]
-    key = jax.random.PRNGKey(3)
-    thetas, keys = draw_parameters(con_prob, key, CL_RUNS, 0.3), noise_keys(key, CL_RUNS)
-    u_r = jnp.tile(jnp.asarray([0.35, 0.23]), (CL_STEPS + NP, 1))
-    y_r = jnp.tile(jnp.asarray([1.5, 1.6]), (CL_STEPS + NP, 1))
-    x0 = jnp.asarray([0.9, 1.0])
-    p0 = params_from_weights(con_prob.V, con_prob.W)
+def _tuning_case(con_prob, kind, steps):
+    """The constrained problem started at x0 = [0.9, 1.0] (active state rows at the first sample),
+    its controller, constant references of ``steps`` samples and a start point p0 away from the
+    problem's weights."""
+    import dataclasses
+
+    prob = dataclasses.replace(con_prob, x0=jnp.asarray([0.9, 1.0]))
+    ctrl = lj.NMPC(prob) if kind == "NMPC" else lj.LRMPC(prob)
+    u_r = jnp.tile(jnp.asarray([0.35, 0.23]), (steps + NP, 1))
+    y_r = jnp.tile(jnp.asarray([1.5, 1.6]), (steps + NP, 1))
+    p0 = params_from_weights(prob.V, prob.W)
     p0 = {"V": p0["V"] + 0.1 * jnp.arange(2 * NP) - 0.3, "W": p0["W"] - 0.05 * jnp.arange(2 * NP)}
+    return prob, ctrl, u_r, y_r, p0
 
-    # noise_std = 0: the controller sees x0 at sample 0 (u_prev = u_ref[0]); check its tightened rows
+
+def _first_solve_has_active_rows(request, kind, ctrl, prob, u_r, y_r, p0):
+    """At the weights p0 the first sample's solve (the controller sees x0, u_prev = u_ref[0]) has
+    active state rows: predicted states on x_max (NMPC) or robustly tightened rows (LRMPC)."""
     V, W = weights_from_params(p0, NP)
-    c0 = with_weights(ctrl, V, W)
-    (_, (s0, sl)), _ = lr["vg"](c0, x0, y_r[:NP], u_r[:NP], u_r[0])
-    sl = np.asarray(sl)
-    assert bool(s0.converged) and np.sum(np.abs(sl) <= 1e-9) >= 1 and sl.min() >= -1e-9
+    if kind == "NMPC":  # (op by op: cheaper than compiling one more NMPC program for one call)
+        s0 = with_weights(ctrl, V, W).solve_core(prob.x0, u_r[:NP], y_r[:NP], None, None, u_r[0])
+        X = np.asarray(integrate.rollout(prob.model, prob.x0, s0.u, prob.w, prob.theta_nom, prob.Td, prob.n_sub)[0])
+        assert np.abs(X - T.XMAX).min() <= 1e-8 and np.all(X <= T.XMAX + 1e-8)
+    else:
+        (_, (s1, sl)), _ = request.getfixturevalue("lr")["vg"](with_weights(ctrl, V, W), prob.x0, y_r[:NP],
+                                                                u_r[:NP], u_r[0])
+        sl = np.asarray(sl)
+        assert bool(s1.converged) and np.sum(np.abs(sl) <= 1e-9) >= 1 and sl.min() >= -1e-9
 
-    def obj(p):
-        V, W = weights_from_params(p, NP)
-        return closed_loop_objective(ctrl, V, W, thetas, keys, x0, u_r, y_r, steps=CL_STEPS, rho=0.1, noise_std=0.0)
 
-    vg = jax.jit(jax.value_and_grad(obj))  # one compilation for the value and the gradient
-    val, g = vg(p0)
+def test_closed_loop_objective_gradient_constrained_lrmpc(request, con_prob):
+    """d/d(log V, log W) of the tuning objective (``make_objective``: the mean of
+    ``closed_loop_objective`` over the drawn plants, with the log-diag weights) on the constrained
+    LRMPC, 4 samples x 2 drawn plants, against central differences in every coordinate; the first
+    sample's solve has active tightened rows at these weights. (The program is the one the LRMPC
+    case of the next test tunes with: the same shapes.)"""
+    prob, ctrl, u_r, y_r, p0 = _tuning_case(con_prob, "LRMPC", CL_STEPS)
+    # noise_std = 0: the controller sees x0 at sample 0 (u_prev = u_ref[0]); check its tightened rows
+    _first_solve_has_active_rows(request, "LRMPC", ctrl, prob, u_r, y_r, p0)
+    _, vg = make_objective(ctrl, jax.random.PRNGKey(3), n_runs=CL_RUNS, steps=CL_STEPS, rho=0.1, noise_std=0.0,
+                           references=(u_r, y_r))
+    val, g = vg(p0)  # one compilation for the value and the gradient
     assert np.isfinite(float(val))
     flat, unravel = jax.flatten_util.ravel_pytree(p0)
     gflat = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
@@ -480,38 +500,19 @@ def test_closed_loop_objective_gradient_constrained_lrmpc(lr, con_prob):
     np.testing.assert_allclose(gflat, fd, rtol=1e-4, atol=1e-7 * np.abs(fd).max())
 
 
-TUNE_STEPS = 2
-
-
 @pytest.mark.parametrize("kind", ["LRMPC", "NMPC"])
 def test_tune_constrained_problem_and_its_gradient(request, con_prob, kind):
     """``tune`` / ``make_objective`` accept the constrained LRMPC and NMPC (their constrained
     derivatives are the ones verified above): two tuning iterations run with finite gradients, and
-    the objective's gradient (d/d(log V, log W), one drawn plant, 2 samples whose first solve has
-    active state rows) matches central differences."""
-    import dataclasses
-
-    prob = dataclasses.replace(con_prob, x0=jnp.asarray([0.9, 1.0]))
-    ctrl = lj.NMPC(prob) if kind == "NMPC" else lj.LRMPC(prob)
-    u_r = jnp.tile(jnp.asarray([0.35, 0.23]), (TUNE_STEPS + NP, 1))
-    y_r = jnp.tile(jnp.asarray([1.5, 1.6]), (TUNE_STEPS + NP, 1))
-    kw = dict(steps=TUNE_STEPS, rho=0.1, noise_std=0.0, references=(u_r, y_r))
+    the objective's gradient (d/d(log V, log W); NMPC: one drawn plant, 2 samples, LRMPC: the shapes
+    of the test above, so its programs are shared; the first solve has active state rows) matches
+    central differences along 3 random directions."""
+    steps, runs = (TUNE_STEPS, TUNE_RUNS) if kind == "NMPC" else (CL_STEPS, CL_RUNS)
+    prob, ctrl, u_r, y_r, p0 = _tuning_case(con_prob, kind, steps)
+    kw = dict(steps=steps, rho=0.1, noise_std=0.0, references=(u_r, y_r))
     key = jax.random.PRNGKey(5)
-    loss, vg = make_objective(ctrl, key, n_runs=1, **kw)
-    p0 = params_from_weights(prob.V, prob.W)
-    p0 = {"V": p0["V"] + 0.1 * jnp.arange(2 * NP) - 0.3, "W": p0["W"] - 0.05 * jnp.arange(2 * NP)}
-
-    # the first sample's solve (the controller sees x0, u_prev = u_ref[0]) has active state rows
-    V, W = weights_from_params(p0, NP)
-    if kind == "NMPC":  # (op by op: cheaper than compiling one more NMPC program for one call)
-        s0 = with_weights(ctrl, V, W).solve_core(prob.x0, u_r[:NP], y_r[:NP], None, None, u_r[0])
-        X = np.asarray(integrate.rollout(prob.model, prob.x0, s0.u, prob.w, prob.theta_nom, prob.Td, prob.n_sub)[0])
-        assert np.abs(X - T.XMAX).min() <= 1e-8 and np.all(X <= T.XMAX + 1e-8)
-    else:  # robustly tightened rows active (as in the test above)
-        (_, (s1, sl)), _ = request.getfixturevalue("lr")["vg"](with_weights(ctrl, V, W), prob.x0, y_r[:NP],
-                                                                u_r[:NP], u_r[0])
-        sl = np.asarray(sl)
-        assert bool(s1.converged) and np.sum(np.abs(sl) <= 1e-9) >= 1 and sl.min() >= -1e-9
+    loss, vg = make_objective(ctrl, key, n_runs=runs, **kw)
+    _first_solve_has_active_rows(request, kind, ctrl, prob, u_r, y_r, p0)
 
     val, g = vg(p0)
     assert np.isfinite(float(val))
@@ -524,7 +525,7 @@ def test_tune_constrained_problem_and_its_gradient(request, con_prob, kind):
                    for d in D])
     _report(f"tune objective d/d(log V, log W) along 3 directions, constrained {kind}", D @ gflat, fd)
 
-    res = tune(ctrl, key, n_train=1, n_test=1, iterations=2, learning_rate=1e-2, progress=False, **kw)
+    res = tune(ctrl, key, n_train=runs, n_test=runs, iterations=2, learning_rate=1e-2, progress=False, **kw)
     assert len(res.history["loss"]) == 2 and not any(res.history["skipped"])
     assert all(np.isfinite(res.history["grad_norm"])) and min(res.history["grad_norm"]) > 0
     assert np.isfinite(res.train_after) and np.isfinite(res.test_after)
@@ -569,8 +570,9 @@ def test_soft_weights_are_data_one_program_and_their_derivatives():
             return kind(base.replace(x_soft=rho)).solve_core(x, u_ref, y_ref, None, None, u_prev).u.reshape(-1)
 
         rho0 = np.array([0.3, 0.3])
-        ad = np.asarray(jax.jit(jax.jacfwd(u_of))(jnp.asarray(rho0)))
-        f = jax.jit(u_of)
-        fd = _central_nmpc(lambda r: f(jnp.asarray(r)), rho0) if kind is lj.NMPC else _central(
-            lambda r: f(jnp.asarray(r)), rho0, h=1e-6)[0]
+        # one program: the Jacobian and (aux) the inputs, whose values the differences use
+        jac = jax.jit(jax.jacfwd(lambda r: (u_of(r),) * 2, has_aux=True))
+        ad = np.asarray(jac(jnp.asarray(rho0))[0])
+        f = lambda r: jac(jnp.asarray(r))[1]
+        fd = _central_nmpc(f, rho0) if kind is lj.NMPC else _central(f, rho0, h=1e-6)[0]
         _report(f"{kind.__name__} d u / d x_soft", ad, fd, rtol=1e-5)

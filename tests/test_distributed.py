@@ -22,7 +22,7 @@ sys.path.insert(0, HERE)
 import _dist_worker as W
 
 TIMEOUT_S = 300  # a whole group, compilation included (the machine may be shared)
-GRAD_CTRL = "nmpc"  # the gradient test's controller (LRMPC's gradient compiles about twice as long)
+GRAD_CTRL = "nmpc"  # the gradient test's controller, on W.grad_problem() (LRMPC's gradient compiles longer)
 
 
 def _free_port():
@@ -124,7 +124,7 @@ def _reference_mc():
 
 
 def _reference_grad():
-    prob = lj.paper_problem()
+    prob = W.grad_problem()
     _, vg = make_objective(W.grad_controller(GRAD_CTRL, prob), jax.random.PRNGKey(11), n_runs=W.N_GRAD,
                            steps=W.STEPS)
     val, g = vg(params_from_weights(prob.V, prob.W))
@@ -159,9 +159,10 @@ def test_monte_carlo_on_n_processes_equals_one_process(groups, n):
 @pytest.mark.parametrize("n", [2, 3])
 def test_tuning_gradient_over_all_processes(grad_groups, n):
     """The loss and gradient are over all runs of all processes (5 runs, padded to 6 on 2 or 3 devices with
-    weight-0 copies): equal to the one-process gradient, on every process. (Slow: a gradient through
-    the closed loop compiles for tens of seconds in each of the 6 processes.)"""
+    weight-0 copies): equal to the one-process gradient, on every process (the NMPC on a one-state tank:
+    a gradient through the closed loop compiles in each of the 6 processes, the tank's in a few seconds)."""
     ref, res = grad_groups
+    assert min(np.abs(ref["grad_V"]).max(), np.abs(ref["grad_W"]).max()) > 0  # a gradient that is there to compare
     for r in res[n]:
         assert abs(float(r["loss"]) - ref["loss"]) <= 1e-12 * abs(ref["loss"])
         for k in ("grad_V", "grad_W"):
