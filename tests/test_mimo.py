@@ -161,9 +161,10 @@ def test_lrmpc_robust_differs_and_stays_in_bounds(prob_rate):
 def test_closed_loop_monte_carlo_and_tuning(prob_rate, make_ctrl):
     ctrl = make_ctrl(prob_rate)
     y_ref = np.array([1.0, 1.1])  # reachable: q1 ~ 0.35, q2 ~ 0.23 at the nominal steady state
-    tr = lj.simulate(ctrl, prob_rate.x0, np.array([0.35, 0.23]), y_ref, steps=8, noise_std=0.01,
+    # 5 samples, as the single run compared with the batch below: one closed-loop program for both
+    tr = lj.simulate(ctrl, prob_rate.x0, np.array([0.35, 0.23]), y_ref, steps=5, noise_std=0.01,
                      theta_plant=np.array([0.44, 0.66]))
-    assert tr.u.shape == (8, 2) and tr.y.shape == (8, 2) and tr.error.shape == (8, 2)
+    assert tr.u.shape == (5, 2) and tr.y.shape == (5, 2) and tr.error.shape == (5, 2)
     assert bool(np.all(np.asarray(tr.info.converged)))
     assert np.all((np.asarray(tr.u) >= 0) & (np.asarray(tr.u) <= np.array([0.6, 0.5]) + 1e-12))
     # the loop moves the levels toward the reference
