@@ -85,13 +85,15 @@ def test_spikes_pass_without_a_gate(prob, ctrl, refs):
 
 
 def _ekf_replay(ekf, tr, *, skip):
-    """The EKF run by hand: predict with the applied input, update unless ``skip[k]``."""
+    """The EKF run by hand: predict with the applied input, update unless ``skip[k]`` (a Python loop of
+    the filter's own steps, each jitted once: op by op, the RK4 loop in ``predict`` compiled anew per call)."""
+    predict, update = jax.jit(ekf.predict), jax.jit(ekf.update)
     s = ekf.init()
     for k in range(STEPS):
         if k > 0:
-            s = ekf.predict(s, tr.u[k - 1])
+            s = predict(s, tr.u[k - 1])
         if not skip[k]:
-            s = ekf.update(s, tr.y[k])
+            s = update(s, tr.y[k])
         np.testing.assert_allclose(np.asarray(tr.x_seen[k]), np.asarray(s.x), rtol=1e-9, atol=1e-12)
     return s
 

@@ -21,12 +21,16 @@ from . import test_mimo as T
 NP = T.NP
 
 
-def _state_pred(prob, x):
-    def f(z, th):
-        xs, ys = integrate.rollout(prob.model, jnp.asarray(x), z.reshape(NP, 2), prob.w, th, prob.Td, prob.n_sub)
-        return xs.reshape(-1)
+def _states(prob, x, z, th):
+    xs, ys = integrate.rollout(prob.model, x, z.reshape(NP, 2), prob.w, th, prob.Td, prob.n_sub)
+    return xs.reshape(-1)
 
-    return f
+
+#: the predicted states and their Jacobians w.r.t. the inputs and theta, jitted once for every case
+#: (the problem and the state are arguments; op by op, each case compiled its rollouts again)
+_pred = jax.jit(_states)
+_pred_du = jax.jit(jax.jacfwd(_states, argnums=2))
+_pred_dth = jax.jit(jax.jacfwd(_states, argnums=3))
 
 
 def _data(prob, x, u_ref, y_ref, u_prev, gamma):
@@ -34,10 +38,10 @@ def _data(prob, x, u_ref, y_ref, u_prev, gamma):
     jax.jacfwd of the whole rollout, the rate block, and the tightened rows x_{j,i} <= x_max_i."""
     z_ref = jnp.asarray(u_ref).reshape(-1)
     th = prob.theta_nom
-    f = _state_pred(prob, x)
-    X0 = np.asarray(f(z_ref, th))
-    Xu = np.asarray(jax.jacfwd(f, argnums=0)(z_ref, th))
-    Xt = np.asarray(jax.jacfwd(f, argnums=1)(z_ref, th))
+    xj = jnp.asarray(x)
+    X0 = np.asarray(_pred(prob, xj, z_ref, th))
+    Xu = np.asarray(_pred_du(prob, xj, z_ref, th))
+    Xt = np.asarray(_pred_dth(prob, xj, z_ref, th))
     # outputs are the states here (y = x)
     D, Rb = (np.asarray(a) for a in horizon.rate_matrices(prob))
     c = np.concatenate([u_prev, np.zeros(2 * NP - 2)])
