@@ -39,7 +39,7 @@ import optax
 
 from .montecarlo import default_references, draw_parameters, noise_keys
 from .problem import growth_extremes
-from .simulate import simulate_core
+from .simulate import simulate, simulate_core
 
 __all__ = ["TuneResult", "weights_from_params", "params_from_weights", "with_weights", "closed_loop_objective",
     "make_objective", "tune", "write_tuning_outputs"]
@@ -325,8 +325,9 @@ def write_tuning_outputs(res: TuneResult, ctrl_before, out: str, *, steps: int =
     theta_plot = growth_extremes(prob)[0] if prob.model.theta_increases_output is not None else prob.theta_nom
     fig, ax = plt.subplots(figsize=(7, 4))
     for label, c in (("before", ctrl_before), ("after", res.ctrl)):
-        tr = simulate_core(c, prob.x0, jnp.asarray(u_ref), jnp.asarray(y_ref), theta_plot, jax.random.PRNGKey(0),
-                           jnp.asarray(0.1), steps=steps)
+        # the public, jitted closed loop: one program for both (op by op, each loop compiled its scan anew)
+        tr = simulate(c, prob.x0, jnp.asarray(u_ref), jnp.asarray(y_ref), steps=steps, theta_plant=theta_plot,
+                      key=jax.random.PRNGKey(0), noise_std=0.1)
         ax.plot(np.asarray(tr.t[1:]), np.asarray(jax.vmap(prob.model.output)(tr.x[1:])), label=label)
     t_ref = prob.Ts * np.arange(1, steps + 1)
     ax.plot(t_ref, np.asarray(y_ref[:steps]), "k--", label="reference")

@@ -332,6 +332,19 @@ def _compare_nmpc(name, ad, fd):
     return _report(name, ad, fd)
 
 
+@jax.jit
+def _structure_data(prob, x, z, u_ref, y_ref, u_prev):
+    """The predicted states at the inputs z, their Jacobian (``jax.jacfwd`` of ``integrate.rollout``)
+    and the gradient of the tracking cost (``jax.grad``): no solver code; one program per layout."""
+
+    def states(z_):
+        return integrate.rollout(prob.model, x, z_.reshape(NP, 2), prob.w, prob.theta_nom, prob.Td,
+                                 prob.n_sub)[0].reshape(-1)
+
+    g = jax.grad(lambda z_: lj.controllers.nmpc.tracking_cost(prob, x, z_, u_ref, y_ref, None, None, u_prev))(z)
+    return states(z), jax.jacfwd(states)(z), g
+
+
 def _nmpc_structure(prob, x, u_ref, y_ref, u_prev, u, rho):
     """The active set of a constrained NMPC solution (x <= x_max rows only) from the solution alone
     (jax.jacfwd of integrate.rollout and jax.grad of the tracking cost, no solver code), with the
@@ -341,15 +354,8 @@ def _nmpc_structure(prob, x, u_ref, y_ref, u_prev, u, rho):
     (inputs on a bound, rows at their bound, violated rows)."""
     z = np.asarray(u).reshape(-1)
     lo, hi = np.tile(prob.u_min, NP), np.tile(prob.u_max, NP)
-
-    def states(z_):
-        return integrate.rollout(prob.model, x, z_.reshape(NP, 2), prob.w, prob.theta_nom, prob.Td,
-                                 prob.n_sub)[0].reshape(-1)
-
-    r = np.asarray(states(jnp.asarray(z))) - np.tile(T.XMAX, NP)
-    J = np.asarray(jax.jacfwd(states)(jnp.asarray(z)))
-    g = np.asarray(jax.grad(lambda z_: lj.controllers.nmpc.tracking_cost(prob, x, z_, u_ref, y_ref, None, None,
-                                                                         u_prev))(jnp.asarray(z)))
+    X, J, g = (np.asarray(a) for a in _structure_data(prob, x, jnp.asarray(z), u_ref, y_ref, u_prev))
+    r = X - np.tile(T.XMAX, NP)
     m = 1e-3
     at_lo, at_hi = np.abs(z - lo) <= 1e-12, np.abs(z - hi) <= 1e-12
     free = ~(at_lo | at_hi)
