@@ -11,7 +11,8 @@ entries), twice. Every process's exit status is recorded: a negative status is a
 signal (a crash inside XLA would show as SIGSEGV / SIGABRT). One JSON line per
 phase and a final summary line with the number of crashes and failures.
 
-``--smoke``: 2 rounds and 2 concurrent runs of a tiny Monte-Carlo command (the NMPC, 2 runs of 3 samples).
+``--smoke``: 2 rounds (cold, warm) and one trial of 2 concurrent runs on an emptied folder, of a tiny
+Monte-Carlo command (the NMPC, 2 runs of 3 samples): every phase's code, 4 processes.
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ def main():
                       wall_s=time.perf_counter() - t0, cache_files=sum(len(f) for _, _, f in os.walk(cache)))
             if rc != 0:
                 bad.append({"phase": f"round {i}", "command": name, "returncode": rc, "stderr": err[-2000:]})
-        for trial in range(2):
+        for trial in range(1 if args.smoke else 2):
             if trial == 0:
                 empty(cache)  # all racing to write the same entries
             procs = [(names[j % len(names)], start(COMMANDS[names[j % len(names)]], cache, tempfile.mkdtemp(dir=root)))
@@ -97,7 +98,8 @@ def main():
             em.record("cache_concurrent", trial=trial, start="empty" if trial == 0 else "filled", processes=conc,
                       returncodes=rcs, wall_s=time.perf_counter() - t0)
     crashes = [b for b in bad if isinstance(b["returncode"], int) and b["returncode"] < 0]
-    em.record("cache_stress_summary", runs=rounds + 2 * conc, failures=len(bad), crashes=len(crashes), details=bad)
+    em.record("cache_stress_summary", runs=rounds + (1 if args.smoke else 2) * conc, failures=len(bad),
+              crashes=len(crashes), details=bad)
     return 1 if bad else 0
 
 

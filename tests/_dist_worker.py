@@ -25,7 +25,7 @@ def grad_problem():
     """The gradient test's problem: a first-order tank dx/dt = -a x + b u + c (theta = [a, b]), Np = 4.
     What is tested is how the runs and the gradient are split over the processes, which does not depend
     on the model; the tank's closed-loop gradient compiles in about a third of the time of the paper
-    problem's (that compile is paid once in each of the 5 worker processes)."""
+    problem's (that compile is paid once in each worker process of the gradient groups)."""
     import jax.numpy as jnp
     import numpy as np
 

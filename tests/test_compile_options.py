@@ -75,8 +75,10 @@ for name in ("NMPC", "LRMPC"):  # the LRMPC's programs are those where the emitt
     tr = lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=6, theta_plant=lj.theta_real(prob), noise_std=0.1,
                      key=jax.random.PRNGKey(4))
     out[name + "_sim_x"], out[name + "_sim_u"] = np.asarray(tr.x), np.asarray(tr.u)
-    for fast in ((False, True) if name == "LRMPC" else ()):  # the batches: the LRMPC's (compiling them at
-        # XLA's default optimisation is most of this test's minute; the NMPC's batch adds no other code path)
+    # the batches: the LRMPC's (compiling them at XLA's default optimisation is most of this test's
+    # minute; the NMPC's batch adds no other code path), with and without the per-program options
+    # (with the fast emitters already everywhere, fast_compile=True would compile the same code again)
+    for fast in (() if name != "LRMPC" else (False,) if sys.argv[2] == "everywhere" else (False, True)):
         mc = lj.monte_carlo(c, jax.random.PRNGKey(5), n_runs=3, steps=6, fast_compile=fast)
         out[f"{name}_mc{int(fast)}_x"], out[f"{name}_mc{int(fast)}_u"] = np.asarray(mc.x), np.asarray(mc.u)
 np.savez(sys.argv[1], **out)
@@ -100,8 +102,10 @@ def test_fast_options_change_the_compiler_not_the_answers(tmp_path):
     a, b = runs["per_program"][1], runs["everywhere"][1]
     ref_keys = [k for k in a.files if "_mc0_" in k]  # XLA's default emitters, vmapped batch
     assert ref_keys
+    assert set(b.files) == {k for k in a.files if "_mc1_" not in k}
     for k in a.files:
         assert np.all(np.isfinite(a[k])), k
+    for k in b.files:
         np.testing.assert_allclose(b[k], a[k], rtol=1e-12, atol=1e-13, err_msg=f"{k}: per-program vs everywhere")
     for k in ref_keys:
         np.testing.assert_allclose(a[k.replace("_mc0_", "_mc1_")], a[k], rtol=1e-12, atol=1e-13,

@@ -1,5 +1,5 @@
-"""Multi-process JAX (jax.distributed, gloo on CPU): monte_carlo and the tuning gradient on 2 and 3
-local processes (one CPU device each, runs not a multiple of the process count) equal the
+"""Multi-process JAX (jax.distributed, gloo on CPU): monte_carlo on 2 and 3 local processes and the
+tuning gradient on 2 (one CPU device each, runs not a multiple of the process count) equal the
 one-process results of this test process."""
 
 import os
@@ -23,6 +23,7 @@ import _dist_worker as W
 
 TIMEOUT_S = 300  # a whole group, compilation included (the machine may be shared)
 GRAD_CTRL = "nmpc"  # the gradient test's controller, on W.grad_problem() (LRMPC's gradient compiles longer)
+GRAD_SIZES = (2,)  # process counts of the gradient groups
 
 
 def _free_port():
@@ -81,17 +82,17 @@ def _skip_if_unusable():
         pytest.skip("this JAX has no jax.distributed / make_array_from_callback")
 
 
-def _run_groups(tmp_path_factory, flags, reference):
-    """Start a 2- and a 3-process group, compute the one-process reference meanwhile, collect."""
+def _run_groups(tmp_path_factory, flags, reference, sizes=(2, 3)):
+    """Start a group of processes per entry of ``sizes``, compute the one-process reference meanwhile, collect."""
     _skip_if_unusable()
-    dirs = {n: tmp_path_factory.mktemp(f"dist{n}") for n in (2, 3)}
+    dirs = {n: tmp_path_factory.mktemp(f"dist{n}") for n in sizes}
     started = {}
     try:
-        for n in (2, 3):
+        for n in sizes:
             started[n] = _start_group(n, str(dirs[n]), flags(n))
         ref = reference()
         deadline = time.monotonic() + TIMEOUT_S
-        res = {n: _wait_group(started[n], str(dirs[n]), deadline) for n in (2, 3)}
+        res = {n: _wait_group(started[n], str(dirs[n]), deadline) for n in sizes}
     finally:
         for procs in started.values():
             for p, _ in procs:
@@ -112,7 +113,11 @@ def groups(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def grad_groups(tmp_path_factory):
-    return _run_groups(tmp_path_factory, lambda n: ("--grad", GRAD_CTRL), _reference_grad)
+    """The tuning gradient on 2 processes (5 runs padded to 6: a weight-0 copy). The sum over the
+    processes is one collective whatever their number; the 3-process case of the split and the
+    padding is the Monte-Carlo's (``groups``), so a second gradient group of 3 processes (each
+    compiling the closed-loop gradient, ~18 CPU-s) is not run."""
+    return _run_groups(tmp_path_factory, lambda n: ("--grad", GRAD_CTRL), _reference_grad, sizes=GRAD_SIZES)
 
 
 def _reference_mc():
@@ -156,11 +161,11 @@ def test_monte_carlo_on_n_processes_equals_one_process(groups, n):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("n", GRAD_SIZES)
 def test_tuning_gradient_over_all_processes(grad_groups, n):
-    """The loss and gradient are over all runs of all processes (5 runs, padded to 6 on 2 or 3 devices with
-    weight-0 copies): equal to the one-process gradient, on every process (the NMPC on a one-state tank:
-    a gradient through the closed loop compiles in each of the 6 processes, the tank's in a few seconds)."""
+    """The loss and gradient are over all runs of all processes (5 runs, padded to 6 on 2 devices with a
+    weight-0 copy): equal to the one-process gradient, on every process (the NMPC on a one-state tank:
+    a gradient through the closed loop compiles in each process, the tank's in a few seconds)."""
     ref, res = grad_groups
     assert min(np.abs(ref["grad_V"]).max(), np.abs(ref["grad_W"]).max()) > 0  # a gradient that is there to compare
     for r in res[n]:

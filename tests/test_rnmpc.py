@@ -146,6 +146,27 @@ def _case(sol, k):
 # ----------------------------------------------------------------------------- against scipy
 
 
+def test_horizon_cost_helper_equals_the_plain_numpy_rk4():
+    """The reference's horizon costs (tests/helpers.py, lane-vectorised RK4 with complex-step
+    gradients) equal the plain numpy RK4 of droop_numpy one scenario at a time, and the
+    complex-step gradient equals central differences of it."""
+    x, u_ref, y_ref = CASES[1]
+    u = np.clip(u_ref + 0.1, LO, HI)
+    thetas = np.asarray(scenario_set(PROB, "vertices"))
+    c, g = droop_horizon_costs(x, u, u_ref, y_ref, thetas, **NP_ARGS)
+    V, W = NP_ARGS["V"], NP_ARGS["W"]
+
+    def plain(uu, th):
+        e, r = uu - u_ref, _predict_numpy(x, uu, th) - y_ref
+        return e @ V @ e + r @ W @ r
+
+    np.testing.assert_allclose(c, [plain(u, th) for th in thetas], rtol=1e-13)
+    h = 1e-6
+    fd = np.array([[(plain(u + h * e, th) - plain(u - h * e, th)) / (2 * h) for e in np.eye(len(u))] for th in thetas])
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
+
+
+
 def _check_vs_scipy(batch, k, name):
     sol = _case(batch[name], k)
     u_ref_np, F_ref = reference(k, name)

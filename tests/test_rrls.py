@@ -97,11 +97,19 @@ def _jitted_search(search):
     return jax.jit(functools.partial(lj.rrls, search=search, full_output=True))
 
 
+#: the shapes of the golden-section and grid searches: the smallest, the paper's LRMPC size and the
+#: largest, the three with hard cases (the search is one-dimensional in lambda whatever the shape;
+#: every shape compiles its own program per search, ~1.5 s each, and the secant search of
+#: test_value_and_z_match_reference covers all six)
+SEARCH_SHAPES = [(2, 2, 1), (5, 5, 6), (8, 8, 6)]
+SEARCH_CASES = [c for c in CASES if c[1] in SEARCH_SHAPES]
+
+
 @pytest.mark.parametrize("search", ["golden", "grid"])
-@pytest.mark.parametrize("case", CASES, ids=IDS)
+@pytest.mark.parametrize("case", SEARCH_CASES, ids=[IDS[CASES.index(c)] for c in SEARCH_CASES])
 def test_other_searches_match_reference(case, search):
     """The paper's golden-section search and the parallel grid meet the same
-    contract as the default secant search."""
+    contract as the default secant search (every kind of case, on SEARCH_SHAPES)."""
     inst, z_ref, v_ref, info = reference(case)
     sol = _jitted_search(search)(*_args(inst))
     assert bool(sol.converged)

@@ -10,7 +10,10 @@ from lrmpc_jax.montecarlo import draw_parameters, noise_keys
 from lrmpc_jax.solvers.qp import solve_box_qp
 from lrmpc_jax.tuning import make_objective, params_from_weights, weights_from_params
 
-STEPS, RUNS = 24, 8
+#: the closed loops of every objective here (samples, drawn plants): one shape, so that the LRMPC's
+#: objective and its gradient compile once for the module (each compile costs a few seconds; the
+#: shapes do not change what is checked)
+STEPS, RUNS = 12, 4
 
 
 def _params(prob):
@@ -42,7 +45,7 @@ def test_objective_matches_separate_closed_loops(prob):
     separate ``lj.simulate`` runs on the same draws and noise keys (another code path:
     one public simulate call per run, numpy averaging); another key gives other draws."""
     ctrl = lj.LRMPC(prob)
-    key, n_runs, steps, rho = jax.random.PRNGKey(1), 2, 6, 0.1
+    key, n_runs, steps, rho = jax.random.PRNGKey(1), RUNS, STEPS, 0.1
     loss, _ = make_objective(ctrl, key, n_runs=n_runs, steps=steps, rho=rho)
     p = params_from_weights(prob.V, prob.W)
     thetas = draw_parameters(prob, key, n_runs, 0.3)
@@ -98,14 +101,14 @@ def test_qp_implicit_gradient_matches_unrolled_projected_gradient():
 
 
 def test_tune_reduces_training_cost_and_reports_nonfinite(prob, tmp_path):
-    res = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=2, n_test=2, steps=6, iterations=3,
+    res = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=RUNS, n_test=RUNS, steps=STEPS, iterations=3,
                   learning_rate=1e-3, progress=False, out=str(tmp_path))
     assert len(res.history["loss"]) == 3 and not any(res.history["skipped"])
     assert res.train_after < res.train_before
     assert (tmp_path / "tune_history.csv").exists() and (tmp_path / "tune_loss.png").exists()
     np.testing.assert_array_less(0, np.linalg.eigvalsh(np.asarray(res.V)))
     # a NaN objective (rho = nan) is detected: every step skipped, weights unchanged
-    bad = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=2, n_test=2, steps=6, iterations=2,
+    bad = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=RUNS, n_test=RUNS, steps=STEPS, iterations=2,
                   rho=float("nan"), progress=False)
     assert all(bad.history["skipped"])
     np.testing.assert_allclose(bad.V, prob.V)
