@@ -278,8 +278,7 @@ def test_constrained_nmpc_point_is_active_and_smooth(nmpc, con_prob):
     ctrl, x, vg, _ = nmpc
     (_, sol), _ = vg(x)
     assert bool(sol.converged), int(sol.status)
-    X = np.asarray(integrate.rollout(con_prob.model, x, sol.u, con_prob.w, con_prob.theta_nom, con_prob.Td,
-                                     con_prob.n_sub)[0])
+    X = _predicted_states(con_prob, x, sol.u, *(jnp.asarray(a) for a in T.CON_CASES[0][1:]))
     assert np.abs(X - T.XMAX).min() <= 1e-8 and np.all(X <= T.XMAX + 1e-8)
     f = lambda v: float(vg(jnp.asarray(v))[0][0])
     fd6, _ = _central(f, x)
@@ -343,6 +342,13 @@ def _structure_data(prob, x, z, u_ref, y_ref, u_prev):
 
     g = jax.grad(lambda z_: lj.controllers.nmpc.tracking_cost(prob, x, z_, u_ref, y_ref, None, None, u_prev))(z)
     return states(z), jax.jacfwd(states)(z), g
+
+
+def _predicted_states(prob, x, u, u_ref, y_ref, u_prev):
+    """The predicted states [Np, nx] at the inputs u (``integrate.rollout`` in the jitted
+    :func:`_structure_data`: one program per layout, not an op-by-op rollout)."""
+    z = jnp.asarray(u).reshape(-1)
+    return np.asarray(_structure_data(prob, x, z, u_ref, y_ref, u_prev)[0]).reshape(NP, -1)
 
 
 def _nmpc_structure(prob, x, u_ref, y_ref, u_prev, u, rho):
@@ -473,9 +479,9 @@ def _first_solve_has_active_rows(request, kind, ctrl, prob, u_r, y_r, p0):
     """At the weights p0 the first sample's solve (the controller sees x0, u_prev = u_ref[0]) has
     active state rows: predicted states on x_max (NMPC) or robustly tightened rows (LRMPC)."""
     V, W = weights_from_params(p0, NP)
-    if kind == "NMPC":  # (op by op: cheaper than compiling one more NMPC program for one call)
-        s0 = with_weights(ctrl, V, W).solve_core(prob.x0, u_r[:NP], y_r[:NP], None, None, u_r[0])
-        X = np.asarray(integrate.rollout(prob.model, prob.x0, s0.u, prob.w, prob.theta_nom, prob.Td, prob.n_sub)[0])
+    if kind == "NMPC":  # the programs of the case tests (this layout; the weights are data)
+        (_, s0), _ = _nmpc_case_fns()[1](with_weights(ctrl, V, W).prob, prob.x0, u_r[:NP], y_r[:NP], u_r[0])
+        X = _predicted_states(prob, prob.x0, s0.u, u_r[:NP], y_r[:NP], u_r[0])
         assert np.abs(X - T.XMAX).min() <= 1e-8 and np.all(X <= T.XMAX + 1e-8)
     else:
         (_, (s1, sl)), _ = request.getfixturevalue("lr")["vg"](with_weights(ctrl, V, W), prob.x0, y_r[:NP],

@@ -96,7 +96,8 @@ def test_summary_excludes_unhealthy_runs(runs):
 
 
 def test_adaptive_plant_stays_physical_and_matches_solve_ivp(prob, runs, thetas):
-    """The adaptive plant replayed by scipy's Radau (rtol 1e-11) from x0, driven by the
+    """The adaptive plant replayed by scipy's LSODA (stiff/non-stiff switching, rtol 1e-11; Radau
+    agrees as well and takes 1.5x longer) from x0, driven by the
     same applied inputs (held per sample): <= 1e-6 relative everywhere."""
     _, ada = runs
     assert np.asarray(ada.healthy).all() and (np.asarray(ada.plant_status) == 0).all()
@@ -107,7 +108,7 @@ def test_adaptive_plant_stays_physical_and_matches_solve_ivp(prob, runs, thetas)
         th, u = thetas[i], np.asarray(ada.u[i])
         xs = np.asarray(prob.x0, float)
         for k in range(STEPS):
-            sol = solve_ivp(lambda t, y: helpers.droop_numpy(y, u[k], w, th), (0.0, prob.Ts), xs, method="Radau",
+            sol = solve_ivp(lambda t, y: helpers.droop_numpy(y, u[k], w, th), (0.0, prob.Ts), xs, method="LSODA",
                             rtol=1e-11, atol=1e-14)
             assert sol.success
             xs = sol.y[:, -1]
@@ -125,7 +126,7 @@ def test_adaptive_with_light_and_step_limit(prob, ctrl, refs, thetas):
     w = np.asarray(prob.w)
     for k in range(steps):
         f = lambda t, y: helpers.droop_numpy(y, float(tr.u[k]), np.array([w[0], lam(t)]), thetas[2])
-        sol = solve_ivp(f, (k * prob.Ts, (k + 1) * prob.Ts), np.asarray(tr.x[k]), method="Radau", rtol=1e-11,
+        sol = solve_ivp(f, (k * prob.Ts, (k + 1) * prob.Ts), np.asarray(tr.x[k]), method="LSODA", rtol=1e-11,
                         atol=1e-14)
         np.testing.assert_allclose(np.asarray(tr.x[k + 1]), sol.y[:, -1], rtol=1e-7)
     # a step limit too small: reported as a code (then recorded per sample as unhealthy, status 1), never raised
