@@ -26,8 +26,10 @@ def tanks_rhs(x, u, w, theta):
 
 
 def tanks_np(x, u, theta, w=0.05):
+    """The tanks in numpy; x [2] or [2, B] and u [2] or [2, B] (a batch of rollouts: the
+    reference's finite-difference rollouts run as one, ``vectorized=True``)."""
     a1, a2 = theta[0], theta[1]
-    s1, s2 = np.sqrt(max(x[0], 0.0)), np.sqrt(max(x[1], 0.0))
+    s1, s2 = np.sqrt(np.maximum(x[0], 0.0)), np.sqrt(np.maximum(x[1], 0.0))
     return np.array([u[0] - a1 * s1 + w, u[1] + a1 * s1 - a2 * s2])
 
 
@@ -48,7 +50,7 @@ def make(R=None, **kw):
 
 def spec(prob, R=None):
     return ref.NMPCSpec(f=tanks_np, Ts=TS, n_sub=NSUB, Np=NP, nu=2, nx=2, u_min=[0.0, 0.0], u_max=[0.6, 0.5],
-                        V=np.asarray(prob.V), W=np.asarray(prob.W), R=R, ny=2, output=lambda x: x)
+                        V=np.asarray(prob.V), W=np.asarray(prob.W), R=R, ny=2, output=lambda x: x, vectorized=True)
 
 
 def cases():
@@ -230,7 +232,7 @@ def make_constrained(kind):
 
 def spec_constrained(prob, kind):
     base = dict(f=tanks_np, Ts=TS, n_sub=NSUB, Np=NP, nu=2, nx=2, u_min=[0.0, 0.0], u_max=[0.6, 0.5],
-                V=np.asarray(prob.V), W=np.asarray(prob.W), R=[0.5, 0.3], ny=2, output=lambda x: x)
+                V=np.asarray(prob.V), W=np.asarray(prob.W), R=[0.5, 0.3], ny=2, output=lambda x: x, vectorized=True)
     if kind == "hard-x":
         return ref.NMPCSpec(**base, x_max=XMAX, x_min=[0.2, 0.2])
     if kind == "soft-x":
