@@ -1,5 +1,12 @@
 import os
 
+# One OpenBLAS thread in the test workers and every process they start (set here, in the
+# pytest-xdist controller, before the workers are spawned: they inherit it). The numpy/scipy
+# references multiply tiny matrices, for which OpenBLAS's extra threads only spin: with two
+# workers on two cores they take CPU from the other worker (the rrls references alone: 5.4 ->
+# 3.2 CPU-s for the same wall time). Results do not change (each entry is computed by one thread).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 # No program store (lrmpc_jax.program_store) in the suite or the processes it starts: tests
 # monkeypatch library internals, which the store's key cannot see, and a cold process is what
 # the tests of compile counts expect. tests/test_program_store.py turns it on where it tests it.
