@@ -79,14 +79,14 @@ def _release_compiled_programs():
 
 
 # --- the order in which pytest-xdist hands out the modules (pyproject: --dist loadfile --no-loadscope-reorder) ---
-#: the longest modules (wall seconds in a full run on the 2-core machine, session 13: 214, 158, 95, 89, 78, 70,
-#: 60, 47, 45, 44, 33, 29; the other ~35 modules take 1-27 s) start first, so that the two workers finish
+#: the longest modules (wall seconds in a full run on the 2-core machine, session 15: 145, 129, 100, 66, 45, 37,
+#: 33, 30, 29, 28, 27, 27; the other ~30 modules take 1-21 s) start first, so that the two workers finish
 #: together (longest-processing-time-first). xdist's default order (most tests first) started the few-test,
 #: long modules (benchmark smoke runs, notebooks, jax.distributed groups) last: one worker idled for the
 #: last ~40 s. A module missing from this list only runs later; nothing is skipped.
-LONGEST_FIRST = ("test_constrained_grads", "test_benchmarks_smoke", "test_mimo", "test_lrmpc_constraints",
-                 "test_distributed", "test_notebooks", "test_tuning", "test_rnmpc", "test_compile_options",
-                 "test_rrls", "test_program_store", "test_contract")
+LONGEST_FIRST = ("test_constrained_grads", "test_benchmarks_smoke", "test_mimo", "test_notebooks", "test_rnmpc",
+                 "test_compile_options", "test_distributed", "test_program_store", "test_tuning", "test_rrls",
+                 "test_lrmpc_constraints", "test_contract")
 
 
 def pytest_collection_modifyitems(session, config, items):
