@@ -350,16 +350,21 @@ def test_constrained_rnmpc_matches_epigraph_reference(kind, k):
         r = ref.solve_minmax(spec_constrained(prob, kind), x, np.asarray(ctrl.scenarios), u_ref, y_ref, u_prev)
         u_ref_sol, cost = r.u, r.cost
     else:
-        # two starts: the reference inputs and the controller's solution; keep the better one
+        # two starts: the reference inputs and the controller's solution
         runs = [_shared_slack_minmax(prob, np.asarray(ctrl.scenarios), x, u_ref, y_ref, u_prev, 50.0, z0)
                 for z0 in (np.asarray(u_ref).reshape(-1), np.asarray(sol.u).reshape(-1))]
-        u_ref_sol, _ = min(runs, key=lambda r: r[1])
-        # the exact shared-slack objective at the reference's inputs (SLSQP's own value can sit
-        # ~1e-9 below it: it meets its constraints to its feasibility tolerance only)
         sp, th = spec(prob, R=[0.5, 0.3]), np.asarray(ctrl.scenarios)
-        Xs = np.stack([ref.predict(sp, x, u_ref_sol, t)[0] for t in th])
-        cost = max(ref.nmpc_cost(sp, x, u_ref_sol, t, u_ref, y_ref, u_prev) for t in th) \
-            + 50.0 * np.maximum(Xs - XMAX, 0.0).max(axis=0).sum()
+
+        def shared_slack_objective(u):
+            Xs = np.stack([ref.predict(sp, x, u, t)[0] for t in th])
+            return max(ref.nmpc_cost(sp, x, u, t, u_ref, y_ref, u_prev) for t in th) \
+                + 50.0 * np.maximum(Xs - XMAX, 0.0).max(axis=0).sum()
+
+        # keep the better run by the exact shared-slack objective at its inputs, not by SLSQP's own
+        # value: that can sit ~1e-9 below it (the constraints are met to SLSQP's feasibility
+        # tolerance only), enough to prefer a point 2e-6 off the optimum (seen with one OpenBLAS
+        # thread, whose rounding moves SLSQP's iterates)
+        cost, u_ref_sol = min(((shared_slack_objective(u), u) for u, _ in runs), key=lambda t: t[0])
     np.testing.assert_allclose(np.asarray(sol.u), u_ref_sol, atol=1e-6)
     assert abs(float(sol.value) - cost) <= 1e-9 * max(1.0, abs(cost))
     if kind == "hard-x":
