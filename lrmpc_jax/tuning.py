@@ -277,7 +277,9 @@ def tune(ctrl, key, *, n_train: int = 8, n_test: int = 32, steps: int = 144, ite
             updates, state = opt.update(g, state, params)
             params = optax.apply_updates(params, updates)
         bar.set_postfix(loss=f"{float(val):.4g}", skipped=sum(hist["skipped"]))
-    train_after = float(loss_tr(params))
+    # with other training and test sizes, the training loss comes from the gradient program (one
+    # evaluation) instead of compiling a value-only program for the training draws as well
+    train_after = float(loss_tr(params)) if n_train == n_test else float(vg_tr(params)[0])
     if train_before is None:
         train_before = train_after
     test_after = float(loss_te(params))

@@ -101,10 +101,15 @@ def test_qp_implicit_gradient_matches_unrolled_projected_gradient():
 
 
 def test_tune_reduces_training_cost_and_reports_nonfinite(prob, tmp_path):
-    res = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=RUNS, n_test=RUNS, steps=STEPS, iterations=3,
+    key = jax.random.PRNGKey(2)
+    # a held-out set of another size: tune then takes the final training loss from its gradient
+    # program; it equals the training objective (value-only program) at the tuned weights
+    res = lj.tune(lj.LRMPC(prob), key, n_train=RUNS, n_test=RUNS // 2, steps=STEPS, iterations=3,
                   learning_rate=1e-3, progress=False, out=str(tmp_path))
     assert len(res.history["loss"]) == 3 and not any(res.history["skipped"])
     assert res.train_after < res.train_before
+    loss_tr, _ = make_objective(lj.LRMPC(prob), jax.random.split(key)[0], n_runs=RUNS, steps=STEPS)
+    np.testing.assert_allclose(res.train_after, float(loss_tr(res.params)), rtol=1e-12)
     assert (tmp_path / "tune_history.csv").exists() and (tmp_path / "tune_loss.png").exists()
     np.testing.assert_array_less(0, np.linalg.eigvalsh(np.asarray(res.V)))
     # a NaN objective (rho = nan) is detected: every step skipped, weights unchanged
