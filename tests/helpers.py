@@ -89,21 +89,27 @@ def droop_rk4_batch(x, D, w, th, dt, n, t0=0.0, light=None):
     """Vectorised numpy RK4 of the Droop model (the paper's (68)-(73), written again here).
 
     Args:
-        x: [..., 3] states (any batch shape); D: input(s) broadcastable to x[..., 0],
-        held over the n steps; w = [S_in, I]; th: the six parameters.
+        x: [..., 3] states (any batch shape; complex for complex-step derivatives); D: input(s)
+        broadcastable to x[..., 0], held over the n steps; w = [S_in, I]; th: the six
+        parameters, each a scalar or an array broadcastable to x[..., 0] (one set per lane).
         light: optional function t -> I (then I varies with the stage time).
 
     Returns:
         [..., 3] states after n steps of size dt.
     """
     S_in, I0 = float(w[0]), float(w[1])
-    rho_m, K_s, mu_bar, K_Q, K_sI, K_iI = (float(v) for v in th)
-    X, Q, S = (np.array(x[..., i], dtype=float) for i in range(3))
-    D = np.asarray(D, dtype=float)
+    rho_m, K_s, mu_bar, K_Q, K_sI, K_iI = (np.asarray(v, dtype=float) for v in th)
+    D = np.asarray(D)
+    dtype = np.result_type(np.asarray(x).dtype, D.dtype, float)
+    X, Q, S = (np.array(x[..., i], dtype=dtype) for i in range(3))
+
+    def light_factor(I):
+        return mu_bar * I / (I + K_sI + I * I / K_iI)
+
+    c0 = light_factor(I0) if light is None else None  # constant light: computed once
 
     def f(X, Q, S, t):
-        I = I0 if light is None else float(light(t))
-        mu = mu_bar * I / (I + K_sI + I * I / K_iI) * (1.0 - K_Q / Q)
+        mu = (c0 if light is None else light_factor(float(light(t)))) * (1.0 - K_Q / Q)
         rho = rho_m * S / (S + K_s)
         return (mu - D) * X, rho - mu * Q, (S_in - S) * D - rho * X
 
@@ -171,45 +177,12 @@ def droop_sample_scalar(x, D, w, th, dt, n):
     return np.array([X, Q, S])
 
 
-def _droop_rk4_lanes(x, U, th, w, Td, n_sub):
-    """Outputs [Np, B] of ``B`` lanes (inputs ``U`` [B, Np], parameters ``th`` [B, 6]) from the
-    state ``x`` [3]: the RK4 of :func:`rk4_numpy` on the Droop equations of :func:`droop_numpy`,
-    with the state kept as three lane arrays and the light factor of mu (constant over a horizon)
-    computed once per lane: the same arithmetic, about 1.5x fewer numpy calls (the reference
-    optimisations of the robust NMPC tests call it thousands of times)."""
-    S_in, I = float(w[0]), float(w[1])
-    rho_m, K_s, mu_bar, K_Q, K_sI, K_iI = np.asarray(th).T
-    c_mu = mu_bar * I / (I + K_sI + I**2 / K_iI)
-    dt2, dt6 = 0.5 * Td, Td / 6.0
-    B, Np = U.shape
-    X, Q, S = (np.full(B, float(v), dtype=U.dtype) for v in x)
-
-    def f(X, Q, S, D):
-        rho = rho_m * S / (S + K_s)
-        mu = c_mu * (1 - K_Q / Q)
-        return mu * X - D * X, rho - mu * Q, (S_in - S) * D - rho * X
-
-    Y = np.empty((Np, B), dtype=U.dtype)
-    for j in range(Np):
-        D = U[:, j]
-        for _ in range(n_sub):
-            a1, b1, c1 = f(X, Q, S, D)
-            a2, b2, c2 = f(X + dt2 * a1, Q + dt2 * b1, S + dt2 * c1, D)
-            a3, b3, c3 = f(X + dt2 * a2, Q + dt2 * b2, S + dt2 * c2, D)
-            a4, b4, c4 = f(X + Td * a3, Q + Td * b3, S + Td * c3, D)
-            X = X + dt6 * (a1 + 2 * a2 + 2 * a3 + a4)
-            Q = Q + dt6 * (b1 + 2 * b2 + 2 * b3 + b4)
-            S = S + dt6 * (c1 + 2 * c2 + 2 * c3 + c4)
-        Y[j] = X
-    return Y
-
-
 def droop_horizon_costs(x, u, u_ref, y_ref, thetas, w, Td, n_sub, V, W, *, grad=True):
     """Horizon costs Pi(x, u, theta_i) = ||u - u_ref||_V^2 + ||Y_i - y_ref||_W^2 for all scenarios.
 
-    Vectorised numpy RK4 (:func:`_droop_rk4_lanes`: the equations of :func:`droop_numpy`
-    integrated as :func:`rk4_numpy` does) over the scenarios and, with ``grad=True``, over the Np
-    complex-step directions (exact gradients to rounding, no JAX involved).
+    Vectorised numpy RK4 (:func:`droop_rk4_batch`, one parameter set per lane) over the
+    scenarios and, with ``grad=True``, over the Np complex-step directions (exact gradients
+    to rounding, no JAX involved).
 
     Args:
         x: [3] state; u, u_ref, y_ref: [Np]; thetas: [n_s, 6]; w: [2].
@@ -229,7 +202,11 @@ def droop_horizon_costs(x, u, u_ref, y_ref, thetas, w, Td, n_sub, V, W, *, grad=
     else:
         U = np.broadcast_to(u, (n_s, Np)).astype(float)
         th = thetas
-    Y = _droop_rk4_lanes(x, U, th, w, Td, n_sub)
+    xs = np.broadcast_to(np.asarray(x, dtype=U.dtype), (U.shape[0], 3))
+    Y = np.empty((Np, U.shape[0]), dtype=U.dtype)
+    for j in range(Np):
+        xs = droop_rk4_batch(xs, U[:, j], w, th.T, Td, n_sub)
+        Y[j] = xs[:, 0]
     E = U - np.asarray(u_ref)[None, :]
     R = Y.T - np.asarray(y_ref)[None, :]
     c = np.einsum("bi,ij,bj->b", E, V, E) + np.einsum("bi,ij,bj->b", R, W, R)
