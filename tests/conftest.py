@@ -4,7 +4,9 @@ import os
 # pytest-xdist controller, before the workers are spawned: they inherit it). The numpy/scipy
 # references multiply tiny matrices, for which OpenBLAS's extra threads only spin: with two
 # workers on two cores they take CPU from the other worker (the rrls references alone: 5.4 ->
-# 3.2 CPU-s for the same wall time). Results do not change (each entry is computed by one thread).
+# 3.2 CPU-s for the same wall time). Results can move at the rounding level (OpenBLAS's kernels depend on
+# the thread count): the references compare to tolerances, and the one that did not (an SLSQP run chosen by
+# SLSQP's own value in tests/test_mimo.py) now compares by the exact objective.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # No program store (lrmpc_jax.program_store) in the suite or the processes it starts: tests
