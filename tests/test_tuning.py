@@ -12,7 +12,8 @@ from lrmpc_jax.tuning import make_objective, params_from_weights, weights_from_p
 
 #: the closed loops of every objective here (samples, drawn plants): one shape, so that the LRMPC's
 #: objective and its gradient compile once for the module (each compile costs a few seconds; the
-#: shapes do not change what is checked)
+#: shapes do not change what is checked). The one exception: the held-out set of the first tune run,
+#: of another size on purpose (tune's path for different training and held-out sizes)
 STEPS, RUNS = 12, 4
 
 
@@ -113,7 +114,7 @@ def test_tune_reduces_training_cost_and_reports_nonfinite(prob, tmp_path):
     assert (tmp_path / "tune_history.csv").exists() and (tmp_path / "tune_loss.png").exists()
     np.testing.assert_array_less(0, np.linalg.eigvalsh(np.asarray(res.V)))
     # a NaN objective (rho = nan) is detected: every step skipped, weights unchanged
-    bad = lj.tune(lj.LRMPC(prob), jax.random.PRNGKey(2), n_train=RUNS, n_test=RUNS, steps=STEPS, iterations=2,
+    bad = lj.tune(lj.LRMPC(prob), key, n_train=RUNS, n_test=RUNS, steps=STEPS, iterations=2,
                   rho=float("nan"), progress=False)
     assert all(bad.history["skipped"])
     np.testing.assert_allclose(bad.V, prob.V)
