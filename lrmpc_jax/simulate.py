@@ -57,6 +57,7 @@ from . import _checks, program_store
 from .compile_options import FAST_COMPILE, at_top_level
 from .faults import FaultFlags, check_faults
 from .integrate import adaptive_sample, step_sample
+from .solvers import remat
 
 __all__ = ["Trajectory", "simulate", "check_estimator", "check_integral_gain", "check_plant", "simulate_core",
     "PLANT_MESSAGES"]
@@ -465,8 +466,9 @@ def simulate_core(ctrl, x0, u_ref, y_ref, theta_plant, key, noise_std, *, steps,
     # (Controller.init_warm: its shift is the reference window up to its last entry)
     warm0 = ctrl.init_warm(U_ref[0])
     # rematerialise each sample in reverse mode (tuning): keeps gradient memory O(steps * state)
-    # instead of storing every solver intermediate of every sample; no effect on the forward pass
-    body = jax.checkpoint(body)
+    # instead of storing every solver intermediate of every sample, except the results of the
+    # solvers' searches (lrmpc_jax.solvers.remat: not run again backwards); no effect on the forward pass
+    body = jax.checkpoint(body, policy=remat.POLICY)
     z0 = jnp.zeros(y_tail, jnp.float64)
     est0 = None if estimator is None else estimator.init()
     u0 = jnp.clip(u_ref[0], prob.u_min, prob.u_max).astype(jnp.float64)

@@ -29,6 +29,7 @@ from ..solvers.admm_qp import solve_qp_admm_core
 from ..solvers.implicit import implicit_box_argmin, implicit_kkt_argmin
 from ..solvers.ineq_qp import active_rows, solve_qp_core
 from ..solvers.qp import solve_box_qp_core
+from ..solvers.remat import keep
 from ..solvers.sqp import Step, sqp
 from .base import Controller, check_options, fallback, warm_from_reference, warm_u
 
@@ -187,11 +188,12 @@ class NMPC(Controller):
             # with state/output (or input-rate) rows: the implicit function theorem on the KKT
             # system of the final active set (lrmpc_jax.solvers.implicit.implicit_kkt_argmin)
             sol, act = self._solve_constrained(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
+            sol, act = keep((sol, act))  # stored for reverse mode (lrmpc_jax.solvers.remat)
             z_star = jax.lax.stop_gradient(sol.u.reshape(-1))
             free, eq, weight = _constrained_active_set(prob, z_star, act, lo, hi)
             z = implicit_kkt_argmin(_implicit_cost, _implicit_rows, z_star, params, free, eq, weight)
             return sol._replace(u=jnp.where(sol.fallback, sol.u, z.reshape(prob.u_shape)))
-        sol = self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm))
+        sol = keep(self._solve_nograd(*jax.lax.stop_gradient(params), warm=jax.lax.stop_gradient(warm)))
         z = implicit_box_argmin(_implicit_cost, jax.lax.stop_gradient(sol.u.reshape(-1)), params, lo, hi)
         return sol._replace(u=jnp.where(sol.fallback, sol.u, z.reshape(prob.u_shape)))
 

@@ -38,6 +38,7 @@ from jax import lax
 
 from .. import _checks
 from .. import _results as R_
+from .remat import keep
 
 __all__ = ["QPSolution", "blocking_bound", "solve_box_qp_core", "solve_box_qp"]
 
@@ -196,7 +197,7 @@ def solve_box_qp_core(P, q, lo, hi, R=None, s=None, d=None, z0=None, *, maxiter:
 
     free0 = (z0 > lo) & (z0 < hi)
     st0 = _State(sg(z0), sg(free0), jnp.zeros(R.shape[0], dtype), jnp.asarray(0, jnp.int32), jnp.asarray(False))
-    st = lax.while_loop(cond, body, st0)
+    st = keep(lax.while_loop(cond, body, st0))  # stored for reverse mode (lrmpc_jax.solvers.remat)
 
     # Final differentiable solve on the found active set (implicit differentiation).
     at_hi = (~st.free) & (st.z >= his)

@@ -60,6 +60,7 @@ from .. import _results as RES
 from .batching import sequential_lanes
 from .linesearch import GoldenResult, golden_section, grid_search
 from .qp import QPSolution, solve_box_qp_core
+from .remat import keep
 
 __all__ = ["HARD_CASE_EPS", "RRLSSolution", "SEARCHES", "rrls_core", "rrls", "rrls_lower_level"]
 
@@ -421,6 +422,7 @@ def _rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations, search, qp_
         res = lax.cond(skip, edge, search_fn)
         res = res._replace(evaluations=res.evaluations + 1)  # J(lambda_0)
 
+    res = keep(res)  # the search's result: stored for reverse mode (lrmpc_jax.solvers.remat)
     hard = res.at_lower | degenerate
     # Differentiable lambda*: the search's comparisons carry no derivative, so in the
     # interior case t* is refined by one Newton step on dJ/dt = 0 whose derivative is
