@@ -63,15 +63,16 @@ def test_keep_is_the_identity_outside_a_checkpoint():
 
 def test_policy_gradient_equals_plain_checkpoint_and_central_differences():
     q0 = jnp.asarray([0.9, -1.4, 0.3, 2.0])
-    f_plain, f_kept = _loop(None), _loop(remat.POLICY)
+    f_plain, f_kept = jax.jit(_loop(None)), jax.jit(_loop(remat.POLICY))
     assert float(f_plain(q0)) == float(f_kept(q0))
     g_plain = jax.jit(jax.grad(f_plain))(q0)
     g_kept = jax.jit(jax.grad(f_kept))(q0)
     np.testing.assert_allclose(g_kept, g_plain, rtol=1e-13, atol=1e-15)
     # the later steps have bounds active and variables free: the derivative goes through the active sets
     z, active = jnp.zeros(N), []
+    solve = jax.jit(solve_box_qp_core)
     for k in range(1, STEPS + 1):
-        z = solve_box_qp_core(P, q0 * k + 0.5 * z, LO, HI).z
+        z = solve(P, q0 * k + 0.5 * z, LO, HI).z
         active.append(np.isclose(z, LO, rtol=0, atol=1e-12) | np.isclose(z, HI, rtol=0, atol=1e-12))
     assert np.any(active[-1]) and not np.all(active[-1]) and not np.any(active[0])
     h = 1e-6
