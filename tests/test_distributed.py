@@ -1,4 +1,4 @@
-"""Multi-process JAX (jax.distributed, gloo on CPU): monte_carlo on 2 and 3 local processes and the
+"""Multi-process JAX (jax.distributed, gloo on CPU): monte_carlo on 3 local processes and the
 tuning gradient on 2 (one CPU device each, runs not a multiple of the process count) equal the
 one-process results of this test process."""
 
@@ -24,6 +24,11 @@ import _dist_worker as W
 TIMEOUT_S = 300  # a whole group, compilation included (the machine may be shared)
 GRAD_CTRL = "nmpc"  # the gradient test's controller, on W.grad_problem() (LRMPC's gradient compiles longer)
 GRAD_SIZES = (2,)  # process counts of the gradient groups
+# process counts of the Monte-Carlo groups: 3 (7 runs over 3 devices: uneven shares and padding). A
+# second group of 2 processes ran the same code on a split of the same kind (7 runs over 2, padded to
+# 8), each process compiling the LRMPC's batch programs (~12 CPU-s for the group); two processes stay
+# checked by the gradient group
+MC_SIZES = (3,)
 
 
 def _free_port():
@@ -82,7 +87,7 @@ def _skip_if_unusable():
         pytest.skip("this JAX has no jax.distributed / make_array_from_callback")
 
 
-def _run_groups(tmp_path_factory, flags, reference, sizes=(2, 3)):
+def _run_groups(tmp_path_factory, flags, reference, sizes):
     """Start a group of processes per entry of ``sizes``, compute the one-process reference meanwhile, collect."""
     _skip_if_unusable()
     dirs = {n: tmp_path_factory.mktemp(f"dist{n}") for n in sizes}
@@ -104,10 +109,9 @@ def _run_groups(tmp_path_factory, flags, reference, sizes=(2, 3)):
 
 @pytest.fixture(scope="module")
 def groups(tmp_path_factory):
-    """monte_carlo on 2 and 3 processes (the 2-process group also runs a study in a shared folder)."""
+    """monte_carlo on 3 processes (which also run a study in a shared folder)."""
     study = tmp_path_factory.mktemp("dist_study") / "s"
-    ref, res = _run_groups(tmp_path_factory, lambda n: ("--mc",) + (("--study", str(study)) if n == 2 else ()),
-                           _reference_mc)
+    ref, res = _run_groups(tmp_path_factory, lambda n: ("--mc", "--study", str(study)), _reference_mc, sizes=MC_SIZES)
     return ref, res, study
 
 
@@ -140,7 +144,7 @@ def _maxdiff(a, b):
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
 
 
-@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("n", MC_SIZES)
 def test_monte_carlo_on_n_processes_equals_one_process(groups, n):
     ref, res, _ = groups
     for i, r in enumerate(res[n]):
@@ -177,13 +181,13 @@ def test_tuning_gradient_over_all_processes(grad_groups, n):
 
 def test_study_written_by_process_0_equals_one_process(groups):
     ref, res, study = groups
-    for r in res[2]:
+    for r in res[MC_SIZES[0]]:
         assert _maxdiff(r["x_study"], ref["x"]) <= 1e-12 * np.abs(ref["x"]).max()
     assert sorted(os.listdir(study)) == ["chunk_000000.npz", "chunk_000001.npz", "manifest.json", "study_log.jsonl"]
     # the files are the same study a one-process run would resume
     mc = lj.monte_carlo(lj.LRMPC(lj.paper_problem()), jax.random.PRNGKey(11), n_runs=W.N_RUNS, steps=W.STEPS,
                         chunk_size=W.CHUNK, out=str(study), resume=True, progress=False)
-    np.testing.assert_array_equal(np.asarray(mc.x), res[2][0]["x_study"])
+    np.testing.assert_array_equal(np.asarray(mc.x), res[MC_SIZES[0]][0]["x_study"])
 
 
 def test_initialize_arguments(monkeypatch):
