@@ -297,16 +297,14 @@ def _central_nmpc(f, x):
 
 def test_constrained_nmpc_gradient_matches_central_differences(nmpc):
     """``jax.grad`` of the constrained NMPC solve at the active point above (two inputs on their
-    upper bound, five hard state rows active) against central differences; ``jax.jacfwd`` of the
-    inputs gives the same derivative."""
+    upper bound, five hard state rows active) against central differences. (Forward mode,
+    ``jax.jacfwd``, of the same solver is the degenerate-set test's derivative below; a separate
+    forward-mode program of this point cost ~9 CPU-s of compiling.)"""
     ctrl, x, vg, wts = nmpc
     g = np.asarray(vg(x)[1])
     fd = _central_nmpc(lambda v: float(vg(jnp.asarray(v))[0][0]), x)
     print(f"[fd] constrained NMPC: AD {g} vs FD {fd}")
     _report("constrained NMPC d(w'u)/dx", g, fd)
-    u_ref, y_ref, u_prev = (jnp.asarray(a) for a in T.CON_CASES[0][1:])
-    Jf = jax.jit(jax.jacfwd(lambda x_: ctrl.solve_core(x_, u_ref, y_ref, None, None, u_prev).u))(x)
-    np.testing.assert_allclose(np.einsum("ij,ijk->k", np.asarray(wts), np.asarray(Jf)), g, rtol=1e-12, atol=1e-14)
 
 
 #: (name, soft weight of x_max (None: hard), T.CON_CASES index, (inputs on a bound, rows held as equalities,
