@@ -260,22 +260,21 @@ def nmpc(con_prob):
     """The constrained NMPC at T.CON_CASES[0] as a function of the state: value, solution and gradient
     from the program of ``_nmpc_case_fns`` (the same constraint layout as the "hard" cases below:
     one compilation for both)."""
-    ctrl = lj.NMPC(con_prob)
     x, u_ref, y_ref, u_prev = (jnp.asarray(a) for a in T.CON_CASES[0])
-    _, vg_all, wts = _nmpc_case_fns()
+    _, vg_all, _ = _nmpc_case_fns()
 
     def vg(x_):
         (val, sol), grads = vg_all(con_prob, x_, u_ref, y_ref, u_prev)
         return (val, sol), grads[1]
 
-    return ctrl, x, vg, wts
+    return x, vg
 
 
 def test_constrained_nmpc_point_is_active_and_smooth(nmpc, con_prob):
     """The point of the gradient test below is a fair one: NMPC converges there with an active
     state row (x_max on a predicted state), and its inputs are smooth there (central differences
     with two steps agree), so a correct gradient exists."""
-    ctrl, x, vg, _ = nmpc
+    x, vg = nmpc
     (_, sol), _ = vg(x)
     assert bool(sol.converged), int(sol.status)
     X = _predicted_states(con_prob, x, sol.u, *(jnp.asarray(a) for a in T.CON_CASES[0][1:]))
@@ -300,7 +299,7 @@ def test_constrained_nmpc_gradient_matches_central_differences(nmpc):
     upper bound, five hard state rows active) against central differences. (Forward mode,
     ``jax.jacfwd``, of the same solver is the degenerate-set test's derivative below; a separate
     forward-mode program of this point cost ~9 CPU-s of compiling.)"""
-    ctrl, x, vg, wts = nmpc
+    x, vg = nmpc
     g = np.asarray(vg(x)[1])
     fd = _central_nmpc(lambda v: float(vg(jnp.asarray(v))[0][0]), x)
     print(f"[fd] constrained NMPC: AD {g} vs FD {fd}")
