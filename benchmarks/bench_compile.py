@@ -27,8 +27,9 @@ measurement and mode, and the ratios fast/default.
 checkout (or ``--tree``) alternately, round by round, and add the ratios now / baseline per round:
 timings on a shared machine drift within minutes, so only side-by-side runs compare.
 
-``--smoke``: one small Monte-Carlo command, the first NMPC simulate of 3 samples and
-the ``--emitters`` comparison of the NMPC (3 samples, 2 runs).
+``--smoke``: one small Monte-Carlo command, the first NMPC simulate of 3 samples (cold, in a
+process whose program store is empty, then from that store) and the ``--emitters`` comparison of
+the NMPC (3 samples, 2 runs).
 """
 
 from __future__ import annotations
@@ -286,17 +287,25 @@ def main():
                     implementation="jax", unit="ratio", calls=calls, rounds=rounds,
                     off_median_s=float(np.median(med["off"])), on_median_s=float(np.median(med["on"])))
     for c in sims:
+        if args.smoke and not args.tree:
+            # smoke: two processes on one program store, the first cold (an empty store: it compiles
+            # everything and writes the store), the second loading from it
+            with tempfile.TemporaryDirectory() as store:
+                env = dict(os.environ, LRMPC_CACHE_DIR="off", LRMPC_PROGRAM_STORE=store)
+                cold = _first_simulate(c, steps, env)
+                warm = _first_simulate(c, steps, env)
+            em.emit("first_simulate", [cold["first_simulate_s"]], controller=c, implementation="jax", unit="s",
+                    steps=steps, tree=".", import_s=cold["import_s"], program_store="empty (writes it)")
+            em.emit("first_simulate_from_store", [warm["first_simulate_s"]], controller=c, implementation="jax",
+                    unit="s", steps=steps, tree=".", import_s=warm["import_s"])
+            continue
         vals = []
         for _ in range(repeats):
             env = dict(os.environ, LRMPC_CACHE_DIR="off")
             env.pop("LRMPC_PROGRAM_STORE", None)  # only the command's own store (in its cache folder)
             if args.tree:
                 env["PYTHONPATH"] = os.path.abspath(args.tree)
-            p = subprocess.run([sys.executable, "-c", FIRST_SIMULATE, c, str(steps)], capture_output=True, text=True,
-                               timeout=900, env=env, cwd=args.tree or None)
-            if p.returncode:
-                raise RuntimeError(p.stderr[-3000:])
-            vals.append(json.loads(p.stdout.strip().splitlines()[-1]))
+            vals.append(_first_simulate(c, steps, env, cwd=args.tree or None))
         em.emit("first_simulate", [v["first_simulate_s"] for v in vals], controller=c, implementation="jax", unit="s",
                 steps=steps, tree=args.tree or ".", import_s=float(np.median([v["import_s"] for v in vals])))
         if args.tree:  # an older checkout may have no program store
@@ -306,14 +315,20 @@ def main():
             with tempfile.TemporaryDirectory() as store:
                 env = dict(os.environ, LRMPC_CACHE_DIR="off", LRMPC_PROGRAM_STORE=store)
                 for _fill in range(2):
-                    p = subprocess.run([sys.executable, "-c", FIRST_SIMULATE, c, str(steps)], capture_output=True,
-                                       text=True, timeout=900, env=env)
-                    if p.returncode:
-                        raise RuntimeError(p.stderr[-3000:])
-            stored.append(json.loads(p.stdout.strip().splitlines()[-1]))
+                    rec = _first_simulate(c, steps, env)
+            stored.append(rec)
         em.emit("first_simulate_from_store", [v["first_simulate_s"] for v in stored], controller=c,
                 implementation="jax", unit="s", steps=steps, tree=".",
                 import_s=float(np.median([v["import_s"] for v in stored])))
+
+
+def _first_simulate(controller, steps, env, cwd=None):
+    """One fresh process running ``FIRST_SIMULATE``: its JSON record."""
+    p = subprocess.run([sys.executable, "-c", FIRST_SIMULATE, controller, str(steps)], capture_output=True, text=True,
+                       timeout=900, env=env, cwd=cwd)
+    if p.returncode:
+        raise RuntimeError(p.stderr[-3000:])
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 if __name__ == "__main__":

@@ -5,10 +5,11 @@
 2. The options change the compiler and not the answers: in a fresh process with XLA's default
    emitters, the single-run programs (``simulate``, ``solve``) compile with the per-program
    options and a Monte-Carlo batch with and without ``fast_compile``; in a second fresh process
-   every program compiles with the fast emitters (``XLA_FLAGS``). Closed loops of the NMPC and the
-   LRMPC and batches of the LRMPC agree to rounding across all of them, and the process-wide flag is seen in
-   effect in the second process only. (That the options make compiling faster is measured, not
-   tested: ``benchmarks/bench_compile.py``.)
+   every program compiles with the fast emitters (``XLA_FLAGS``). Closed loops and batches of the
+   LRMPC (the controller whose programs the emitters round differently) agree to rounding across all
+   of them, and the process-wide flag is seen in effect in the second process only. (That the options
+   make compiling faster is measured, not tested, and the NMPC's closed loops under both emitters are
+   run there: ``benchmarks/bench_compile.py --emitters``.)
 """
 
 import json
@@ -70,7 +71,10 @@ import jax, lrmpc_jax as lj
 prob = lj.paper_problem()
 ref = lj.case1_references(prob, 6)
 out = {}
-for name in ("NMPC", "LRMPC"):  # the LRMPC's programs are those where the emitters round differently
+# the LRMPC only: its programs are those where the emitters round differently (the RK4 prediction,
+# its sensitivities, the lambda search, the box QP); the NMPC's closed loop under both emitters is
+# run by benchmarks/bench_compile.py --emitters (its --smoke run too), which reports the difference
+for name in ("LRMPC",):
     c = getattr(lj, name)(prob)
     tr = lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=6, theta_plant=lj.theta_real(prob), noise_std=0.1,
                      key=jax.random.PRNGKey(4))
@@ -78,7 +82,7 @@ for name in ("NMPC", "LRMPC"):  # the LRMPC's programs are those where the emitt
     # the batches: the LRMPC's (compiling them at XLA's default optimisation is most of this test's
     # minute; the NMPC's batch adds no other code path), with and without the per-program options
     # (with the fast emitters already everywhere, fast_compile=True would compile the same code again)
-    for fast in (() if name != "LRMPC" else (False,) if sys.argv[2] == "everywhere" else (False, True)):
+    for fast in ((False,) if sys.argv[2] == "everywhere" else (False, True)):
         mc = lj.monte_carlo(c, jax.random.PRNGKey(5), n_runs=3, steps=6, fast_compile=fast)
         out[f"{name}_mc{int(fast)}_x"], out[f"{name}_mc{int(fast)}_u"] = np.asarray(mc.x), np.asarray(mc.u)
 np.savez(sys.argv[1], **out)
