@@ -37,7 +37,7 @@ Monte-Carlo batch, then runs the Monte-Carlo twice; RNMPC's 100-run batch takes
 minutes on a 2-core CPU, so the default 3 rounds of 3 controllers take the better
 part of an hour (``--controllers`` restricts). ``--smoke``: 1 round, 5 runs of 12
 samples, NMPC only unless ``--controllers`` is given; without ``--baseline`` it
-compares this checkout with itself.
+compares this checkout with itself (one worker, its records on both sides: ratios 1).
 """
 
 from __future__ import annotations
@@ -201,14 +201,18 @@ def main(argv=None) -> int:
               old={"root": roots["old"], **git_state(roots["old"])}, new={"root": roots["new"], **git_state(roots["new"])})
     t0 = time.perf_counter()
     got = {"old": [], "new": []}
+    # smoke without --baseline: this checkout against itself, one worker whose records serve both sides
+    itself = args.smoke and roots["old"] == roots["new"]
     for r in range(args.rounds):
-        for side in ("old", "new"):
+        for side in (("new",) if itself else ("old", "new")):
             print(f"round {r + 1}/{args.rounds}: {side} ({roots[side]})", file=sys.stderr, flush=True)
             for rec in run_worker(side, roots[side], args, args.timeout):
                 rec["round"] = r
                 got[side].append(rec)
                 em.record("compare_worker", **{k: v for k, v in rec.items() if k not in ("name", "machine",
                                                                                                 "loadavg")})
+    if itself:
+        got["old"] = [dict(rec, side="old") for rec in got["new"]]
 
     for name in args.controllers.split(","):
         old = sorted((x for x in got["old"] if x["controller"] == name), key=lambda x: x["round"])

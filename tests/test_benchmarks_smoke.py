@@ -24,8 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if not p.name.startswith("_"))
 TIMEOUT_S = 600
 JOBS = max(1, int(os.environ.get("LRMPC_SMOKE_JOBS", "2")))
-#: started first (the longest), so that the two job slots finish together
-LONGEST_FIRST = ("bench_suite.py", "bench_compare.py", "bench_lrmpc.py", "bench_tuning.py")
+#: started first, longest first (CPU seconds of each --smoke alone, session 17: 39, 18, 18, 18, 12,
+#: 11, 11; the others 3-9), so that the two job slots finish together
+LONGEST_FIRST = ("bench_compile.py", "bench_cstr.py", "bench_suite.py", "stress_cache.py", "bench_qp.py",
+                 "bench_stress.py", "bench_tuning.py")
 
 pytestmark = pytest.mark.slow
 
