@@ -79,9 +79,9 @@ for name in ("LRMPC",):
     tr = lj.simulate(c, prob.x0, ref.u_ref, ref.y_ref, steps=6, theta_plant=lj.theta_real(prob), noise_std=0.1,
                      key=jax.random.PRNGKey(4))
     out[name + "_sim_x"], out[name + "_sim_u"] = np.asarray(tr.x), np.asarray(tr.u)
-    # the batches: the LRMPC's (compiling them at XLA's default optimisation is most of this test's
-    # minute; the NMPC's batch adds no other code path), with and without the per-program options
-    # (with the fast emitters already everywhere, fast_compile=True would compile the same code again)
+    # the batches (compiling them at XLA's default optimisation is most of this test's time), with and
+    # without the per-program options (with the fast emitters already everywhere, fast_compile=True
+    # would compile the same code again)
     for fast in ((False,) if sys.argv[2] == "everywhere" else (False, True)):
         mc = lj.monte_carlo(c, jax.random.PRNGKey(5), n_runs=3, steps=6, fast_compile=fast)
         out[f"{name}_mc{int(fast)}_x"], out[f"{name}_mc{int(fast)}_u"] = np.asarray(mc.x), np.asarray(mc.u)
