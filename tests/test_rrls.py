@@ -120,7 +120,7 @@ def test_other_searches_match_reference(case, search):
 
 def test_secant_uses_few_evaluations():
     """On the interior-case instances the secant search stops after a handful of
-    J(lambda) evaluations (the golden section always spends its 40 + 3)."""
+    J(lambda) evaluations (the golden section always spends its 40 iterations and more)."""
     evals = []
     for case in CASES:
         if reference(case)[3]["lam_rel_gap"] > 1e-6:

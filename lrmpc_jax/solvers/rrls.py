@@ -80,8 +80,9 @@ class RRLSSolution(NamedTuple):
         at_upper: bool, lambda* at the upper bracket end (should not happen).
         converged: bool, every QP converged and lambda* not at the upper end.
         evaluations: number of J(lambda) evaluations.
-        qp_iterations: active-set iterations of the final QP.
-        kkt_error: KKT residual of the final QP.
+        qp_iterations: active-set iterations of the QP at lambda* (the search's point; the
+            answer is that QP moved along its tangent by the Newton refinement, see ``_rrls_core``).
+        kkt_error: KKT residual of that QP.
         status: int32 status code.
     """
 
@@ -434,19 +435,24 @@ def _rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations, search, qp_
     def interior():
         # under vmap this branch is a select evaluated for every lane: hard-case lanes skip their QPs
         def dJ_dt(t):
-            qp_t, _, _ = _lower_level(prep, lo, hi, t, z_lo, qp_maxiter, ~hard)
-            return (prep.gamma2 - 0.25 * _mu_sq(prep, qp_t)) * prep.scale * jnp.exp(t)
+            qp_t, J_t, _ = _lower_level(prep, lo, hi, t, z_lo, qp_maxiter, ~hard)
+            return (prep.gamma2 - 0.25 * _mu_sq(prep, qp_t)) * prep.scale * jnp.exp(t), (qp_t, J_t)
 
-        d1, d2 = jax.jvp(dJ_dt, (t_star,), (jnp.ones_like(t_star),))
+        # one QP at t*: its value, and (forward mode in t) its slope and the tangents of z and mu
+        (d1, (qp_s, J_s)), (d2, (qp_dot, _)) = jax.jvp(dJ_dt, (t_star,), (jnp.ones_like(t_star),))
         d2 = lax.stop_gradient(d2)
+        z_dot, mu_dot = (jnp.where(jnp.isfinite(v), v, 0.0) for v in (qp_dot.z, qp_dot.mu))
         newton = (~res.at_upper) & (d2 > 0) & jnp.isfinite(d1) & jnp.isfinite(d2)
         step = jnp.where(newton, d1 / jnp.where(newton, d2, 1.0), 0.0)
         # keep the Newton step only when it stays inside the final bracket (it then also
         # refines t* quadratically, which makes the closed loop smooth in the data)
         width = lax.stop_gradient(res.upper - res.lower)
         step = jnp.where(jnp.abs(lax.stop_gradient(step)) <= width + 1e-12, step, lax.stop_gradient(step) * 0.0)
-        t_use = t_star - step  # derivative: dt*/dp = -(dJ_t/dp) / J_tt
-        return _lower_level(prep, lo, hi, t_use, z_lo, qp_maxiter, ~hard)
+        dt = -step  # t_use = t* - step; derivative: dt*/dp = -(dJ_t/dp) / J_tt
+        # the QP at t_use to first order in the step (the active set of t* held; the step is at the
+        # search's tolerance, so the second-order term is below rounding): no second QP solve
+        qp = qp_s._replace(z=qp_s.z + z_dot * dt, mu=qp_s.mu + mu_dot * dt)
+        return qp, J_s + d1 * dt, _widths(prep, t_star + dt)[1]
 
     def at_edge():
         return qp_lo, J_lo, lam_lo
@@ -461,7 +467,7 @@ def _rrls_core(A, b, C, V, W, gamma, lo, hi, z0=None, *, iterations, search, qp_
     status = RES.select((~finite, RES.NONFINITE), (qp.status == RES.INFEASIBLE, RES.INFEASIBLE),
                         (~qp.converged, RES.QP_NOT_CONVERGED), (at_upper, RES.LINESEARCH_FAILED))
     converged = finite & qp.converged & ~at_upper
-    n_eval = res.evaluations + 1 + jnp.where(hard, 0, 2)  # lower end; Newton + final QP
+    n_eval = res.evaluations + 1 + jnp.where(hard, 0, 1)  # lower end; the QP at t* (Newton step and answer)
     return RRLSSolution(qp.z, lam, J, prep.sigma1, hard, at_upper, converged, n_eval.astype(jnp.int32),
                         qp.iterations, qp.kkt_error, status)
 
