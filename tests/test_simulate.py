@@ -19,7 +19,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import importlib
-import os
 
 import jax.numpy as jnp
 import numpy as np
@@ -124,25 +123,16 @@ def test_compiles_once_per_shape(prob, ctrl, refs1, refs25):
 
 
 def test_light_profile_is_traced(prob, ctrl, short_refs):
-    """A DayNightLight is a traced argument: amplitude 0 is bit-for-bit the run without a light
-    (with the library's compile options; the suite's unoptimised code generation, XLA_FLAGS with
-    ``NO_OPT_FLAGS``, may round a multiply-add of the two different programs differently: 1 ulp of the
-    states, more in the small residuals the solutions report, such as the projected gradient),
+    """A DayNightLight is a traced argument: amplitude 0 is bit-for-bit the run without a light,
     other numbers reuse the same compiled loop, and the profile equals the same formula given
     as a plain (static) function."""
-    from lrmpc_jax.compile_options import NO_OPT_FLAGS
-
-    exact = not any(f in os.environ.get("XLA_FLAGS", "") for f in NO_OPT_FLAGS)
     u_ref, y_ref = short_refs
     th = lj.theta_real(prob)
     kw = dict(steps=SHORT, theta_plant=th, key=jax.random.PRNGKey(5), noise_std=0.1)
     none = lj.simulate(ctrl, prob.x0, u_ref, y_ref, **kw)
     flat = lj.simulate(ctrl, prob.x0, u_ref, y_ref, light=lj.DayNightLight(amplitude=0.0), **kw)
     for a, b in zip(jax.tree_util.tree_leaves(none), jax.tree_util.tree_leaves(flat)):
-        if exact or not np.issubdtype(np.asarray(a).dtype, np.floating):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        else:
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     n0 = lj_simulate._simulate_jit._cache_size()
     dn = lj.simulate(ctrl, prob.x0, u_ref, y_ref, light=lj.DayNightLight(amplitude=150.0, base=500.0), **kw)
     assert lj_simulate._simulate_jit._cache_size() == n0  # new numbers, same program

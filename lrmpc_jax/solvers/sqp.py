@@ -158,10 +158,7 @@ def sqp(evaluate: Callable, step: Callable, u0, carry0, lo, hi, *, maxiter: int,
         def ls_body(a):
             return trial(0.5 * a[0])
 
-        # the full step is the loop's first trial (a placeholder at alpha = 2, halved): one copy of
-        # ``evaluate`` in the program for all the trials instead of two
-        a0 = (jnp.asarray(2.0, dtype), s.u, jnp.asarray(jnp.nan, jnp.result_type(s.merit)), s.aux)
-        _, u_t, m_t, aux_t = lax.while_loop(lambda a: (a[0] > 1.0) | ls_cond(a), ls_body, a0)
+        _, u_t, m_t, aux_t = lax.while_loop(ls_cond, ls_body, trial(jnp.asarray(1.0, dtype)))
         accept = (m_t <= m + 1e-15 * jnp.abs(m) + 1e-300) & jnp.isfinite(m_t)
         if accept_unresolved:
             accept = accept | ~st.resolvable
