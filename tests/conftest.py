@@ -1,3 +1,4 @@
+import gc
 import os
 
 # One OpenBLAS thread in the test workers and every process they start (set here, in the
@@ -74,10 +75,24 @@ def _release_compiled_programs():
     Every jitted variant compiled by a module otherwise stays alive until the session
     ends; with ~900 tests that is thousands of executables, and late in such sessions
     XLA crashed (segfault in compile, abort serialising) in modules that pass alone.
-    Later modules recompile what they need.
+    Later modules recompile what they need. A full collection then frees what only cycles
+    still held (full collections are rarer in the suite's processes: see below).
     """
     yield
     jax.clear_caches()
+    gc.collect()
+
+
+def pytest_collection_finish(session):
+    """Python's collector in each of the suite's processes, once the test modules are imported
+    (``lrmpc_jax.app.gc_tuning``): the objects alive now are frozen (never visited again) and full
+    collections are ten times rarer. Measured on two modules in one process (test_mimo,
+    test_lrmpc_constraints): 27 full collections, 4.8-5.3 s of 110 s, became 3, 0.11 s, at the same
+    peak memory. Processes the tests start (command-line runs, notebooks, benchmark scripts) keep
+    Python's defaults, except the ``lrmpc`` command, which does the same itself."""
+    from lrmpc_jax.app.gc_tuning import tune_for_compiling
+
+    tune_for_compiling()
 
 
 # --- the order in which pytest-xdist hands out the modules (pyproject: --dist loadfile --no-loadscope-reorder) ---

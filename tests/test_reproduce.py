@@ -53,6 +53,10 @@ def test_writes_every_file(run):
     assert on_disk["settings"]["integral_gain_beyond_paper"] == R.INTEGRAL_GAIN
     report = (out / "report.md").read_text()
     assert "Table IV" in report and "integral action" in report
+    with open(out / "compile_stats_reproduce.json") as fh:  # the command's compile and collector breakdown
+        stats = json.load(fh)
+    assert stats["programs"] > 0 and len(stats["gc"]["collections"]) == 3
+    assert stats["gc"]["collections"][0] > 0  # the young generation still runs: only full collections are rarer
 
 
 @pytest.mark.slow

@@ -395,6 +395,9 @@ def _report_compiles(stats, args):
         return
     snap = stats.snapshot()
     from .. import program_store
+    from .gc_tuning import GCStats
+
+    snap["gc"] = GCStats.start().snapshot()
 
     store = program_store.stats()
     snap["program_store"] = dict(store, folder=program_store.folder())
@@ -419,10 +422,13 @@ def main(argv=None) -> int:
         p.print_help()
         return 0
     from .compile_stats import CompileStats
+    from .gc_tuning import GCStats, tune_for_compiling
 
     stats = CompileStats.start()
+    GCStats.start()
     if args.cmd != "bench" or os.environ.get("LRMPC_CACHE_DIR"):  # the benchmarks measure real compiles
         _enable_compilation_cache()
+    tune_for_compiling()  # jax and lrmpc_jax are imported: never visit their objects again (gc_tuning)
     args.func(args)
     _report_compiles(stats, args)
     return 0
