@@ -14,8 +14,9 @@ one process) ran 27, 4.8-5.3 s of 110 s.
 modules) into the collector's permanent generation (:func:`gc.freeze`: never
 visited again) and makes full collections ten times rarer (the third threshold
 10 -> 100); the two young generations keep Python's defaults, so short-lived
-cycles are collected as before. With it the same runs did 1 full collection
-(0.04-0.06 s) and 3 (0.11 s), at the same peak memory. The ``lrmpc`` command
+cycles are collected as before. With it ``lrmpc reproduce`` (full) did 1 full
+collection (0.06 s) instead of 7 (1.5 s of a 47 s run), at the same peak memory; the two
+test modules 10 instead of 27. The ``lrmpc`` command
 calls it once its imports are done; the test suite calls it in each of its
 processes after collecting the tests (``tests/conftest.py``). The library itself
 never changes the collector: call it in your own scripts if they, too, mostly
