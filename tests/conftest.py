@@ -88,11 +88,11 @@ def pytest_collection_finish(session):
     (``lrmpc_jax.app.gc_tuning``): the objects alive now are frozen (never visited again) and full
     collections are ten times rarer. Measured on two modules in one process (test_mimo,
     test_lrmpc_constraints): 27 full collections, 4.8-5.3 s of 110 s, became 10 (3 of them asked
-    for: the freeze and one per module), at the same peak memory. Processes the tests start (command-line runs, notebooks, benchmark scripts) keep
-    Python's defaults, except the ``lrmpc`` command, which does the same itself. Side by side (four
-    modules under pytest-xdist, two rounds alternating): 144.3 and 153.1 CPU-s with Python's
-    defaults, 140.9 and 145.8 with this; freezing alone (defaults otherwise) 145.4 and 151.7.
-    ``LRMPC_TEST_GC=off`` keeps Python's defaults."""
+    for: the freeze and one per module), at the same peak memory. Side by side (four modules under
+    pytest-xdist, two rounds alternating): 144.3 and 153.1 CPU-s with Python's defaults, 140.9 and
+    145.8 with this; freezing alone (defaults otherwise) 145.4 and 151.7. Processes the tests start
+    (command-line runs, notebooks, benchmark scripts) keep Python's defaults, except the ``lrmpc``
+    command, which does the same itself. ``LRMPC_TEST_GC=off`` keeps Python's defaults here too."""
     from lrmpc_jax.app.gc_tuning import tune_for_compiling
 
     if os.environ.get("LRMPC_TEST_GC") != "off":
