@@ -38,7 +38,6 @@ Examples:
 from __future__ import annotations
 
 import gc
-import threading
 import time
 
 __all__ = ["GCStats", "tune_for_compiling"]
@@ -64,12 +63,15 @@ def tune_for_compiling(full_threshold: int = FULL_COLLECTION_THRESHOLD) -> tuple
 
 
 class GCStats:
-    """Process-wide listener of the collector (``gc.callbacks``; one instance per process)."""
+    """Process-wide listener of the collector (``gc.callbacks``; one instance per process).
+
+    It takes no lock: a collection can start at any allocation, including one made while such
+    a lock is held, and its callback would then wait for it forever. None is needed: the
+    collector never runs two collections at once, and the updates are list stores under the GIL."""
 
     _instance = None
 
     def __init__(self):
-        self._lock = threading.Lock()
         self.collections = [0, 0, 0]
         self.seconds = [0.0, 0.0, 0.0]
         self._t0 = None
@@ -87,12 +89,10 @@ class GCStats:
             self._t0 = time.perf_counter()
         elif self._t0 is not None:
             g = int(info.get("generation", 2))
-            with self._lock:
-                self.collections[g] += 1
-                self.seconds[g] += time.perf_counter() - self._t0
+            self.collections[g] += 1
+            self.seconds[g] += time.perf_counter() - self._t0
             self._t0 = None
 
     def snapshot(self) -> dict:
         """Collections and seconds so far, per generation (young, middle, full)."""
-        with self._lock:
-            return {"collections": list(self.collections), "seconds": [round(s, 3) for s in self.seconds]}
+        return {"collections": list(self.collections), "seconds": [round(s, 3) for s in self.seconds]}
